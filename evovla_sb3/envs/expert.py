@@ -1,0 +1,143 @@
+"""Scripted experts: state machines over end-effector waypoints that act through the 7-D action.
+
+An expert is a list of :class:`ExpertState`. Each state names a TCP target (position and yaw of
+the top-down gripper), a gripper command, and when it is done. :class:`ScriptedExpert` turns the
+current state into an action with a saturated proportional law (full correction per step, capped
+at the controller's per-step limits), so the expert never touches the simulator except to read
+it: replaying its actions from the same seed reproduces the episode.
+
+Every state lasts at least ``MIN_STATE_STEPS`` = 6 control steps (the QC rule of the paper's stage
+dictionaries), and at most its ``max_steps`` (then the expert moves on; the episode will usually
+fail, which the success check reports honestly).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from evovla_sb3.envs.arm import GRIPPER_DOWN
+from evovla_sb3.envs.controller import MAX_ROTATION, MAX_TRANSLATION
+from evovla_sb3.envs.physics import Physics
+
+MIN_STATE_STEPS = 6
+OPEN, CLOSED = 1.0, -1.0
+
+Target = Callable[[Physics, dict], tuple[np.ndarray, float]]
+
+
+def yaw_down(yaw: float) -> np.ndarray:
+    """Rotation matrix of the top-down gripper turned by ``yaw`` (rad) about world z."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ GRIPPER_DOWN
+
+
+def rotation_error(r_des: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """World-frame axis-angle vector that rotates ``r`` onto ``r_des``."""
+    quat, vel = np.zeros(4), np.zeros(3)
+    mujoco.mju_mat2Quat(quat, (r_des @ r.T).ravel())
+    mujoco.mju_quat2Vel(vel, quat, 1.0)
+    return vel
+
+
+def opening_command(opening: float) -> float:
+    """Gripper action value that targets a pad-to-pad ``opening`` (m)."""
+    return float(np.clip(opening / 0.04 - 1.0, -1.0, 1.0))
+
+
+@dataclass
+class ExpertState:
+    """One expert state.
+
+    Args:
+        name: matches the ground-truth stage it is aligned with.
+        target: ``(physics, memory) -> (tcp_position, yaw)``; evaluated every step.
+        grip: ``(physics, steps_in_state) -> gripper action``.
+        tol: position tolerance (m) for ``done_when="reached"``.
+        done_when: ``"reached"`` (TCP within ``tol`` and yaw within 0.05 rad) or ``"dwell"``
+            (after ``dwell`` steps).
+        dwell: steps for ``"dwell"`` states.
+        on_enter: hook to record things in the expert's memory (e.g. the in-hand offset).
+        max_steps: give up on the state after this many steps.
+        speed: fraction (0, 1] of the controller's per-step translation limit to move at.
+        extra_done: an additional condition for leaving the state.
+    """
+
+    name: str
+    target: Target
+    grip: Callable[[Physics, int], float]
+    tol: float = 0.004
+    done_when: str = "reached"
+    dwell: int = MIN_STATE_STEPS
+    on_enter: Callable[[Physics, dict], None] | None = None
+    max_steps: int = 60
+    speed: float = 1.0
+    extra_done: Callable[[Physics, dict], bool] | None = field(default=None)
+
+
+class ScriptedExpert:
+    """Runs a task's expert plan on an env; call :meth:`act` once per control step.
+
+    Args:
+        env: a Discoverse-L env (the unwrapped one is used; the expert reads its physics).
+    """
+
+    def __init__(self, env):
+        self.env = env.unwrapped
+        self.plan: list[ExpertState] = []
+        self.reset()
+
+    def reset(self) -> None:
+        """Start the plan over; call after ``env.reset()``."""
+        self.plan = self.env.expert_plan()
+        self.index, self.steps, self.memory = 0, 0, {}
+        self._entered = False
+
+    @property
+    def state_name(self) -> str:
+        return self.plan[self.index].name if self.index < len(self.plan) else "done"
+
+    def _advance_if_done(self, state: ExpertState, phys: Physics, pos, yaw) -> bool:
+        if self.steps < max(MIN_STATE_STEPS, state.dwell if state.done_when == "dwell" else 0):
+            return False
+        if self.steps >= state.max_steps:
+            return True
+        if state.done_when == "dwell":
+            done = True
+        else:
+            err = np.linalg.norm(pos - phys.tcp)
+            rot = np.linalg.norm(rotation_error(yaw_down(yaw), phys.arm.tcp_mat))
+            done = err < state.tol and rot < 0.05
+        if done and state.extra_done is not None:
+            done = state.extra_done(phys, self.memory)
+        return done
+
+    def act(self) -> np.ndarray:
+        """Return the next 7-D action in [-1, 1]."""
+        phys = self.env.physics
+        while self.index < len(self.plan):
+            state = self.plan[self.index]
+            if not self._entered:
+                if state.on_enter is not None:
+                    state.on_enter(phys, self.memory)
+                self._entered = True
+            pos, yaw = state.target(phys, self.memory)
+            if self._advance_if_done(state, phys, pos, yaw):
+                self.index, self.steps, self._entered = self.index + 1, 0, False
+                continue
+            break
+        else:  # plan finished: hold still with the gripper open
+            action = np.zeros(7)
+            action[6] = OPEN
+            return action
+        self.steps += 1
+        action = np.empty(7)
+        action[:3] = np.clip((pos - phys.tcp) / MAX_TRANSLATION, -state.speed, state.speed)
+        action[3:6] = np.clip(
+            rotation_error(yaw_down(yaw), phys.arm.tcp_mat) / MAX_ROTATION, -1.0, 1.0
+        )
+        action[6] = state.grip(phys, self.steps)
+        return action

@@ -1,0 +1,186 @@
+"""Jujube-Cup: drop the jujube into the cup, then carry the cup by its handle onto the plate.
+
+19 ground-truth stages, cap 400 steps. A jujube (an ellipsoid, 42 x 24 x 21 mm, long axis along
+x) and a 90 mm cup with a handle start on the table; each one's xy is shifted uniformly by up to
++-(0.05, 0.025) m (the DISCOVERSE randomization). The plate (141 mm across) is a static disc.
+
+The cup is built from primitives: a bottom disc and a ring of ``N_WALL`` wall boxes (hollow, inner
+radius 36 mm), with the handle a vertical fin sticking out towards the robot (-x), 8 mm thick
+along y, so that the top-down gripper at yaw 0 pinches it across its thickness.
+
+Expert (19 states) and stages, one to one:
+
+* 0-8, ``jujube/*``: the pick-and-place primitive, placing the jujube 10 mm above the rim over
+  the cup centre. It drops in on release, so ``release`` and ``rise`` judge the drop instead of
+  a resting place: released over the cup's opening, then inside it with the gripper 3 cm clear
+  of jujube and cup (no stage can latch during the drop);
+* 9-18, ``cup/*``: the primitive on the handle (grasp point in the cup's frame) with the plate
+  as the place, plus ``cup/open`` between ``release`` and ``rise``: the fingers open fully
+  (> 5 cm, the success opening) before the gripper rises.
+
+Success: cup upright (own z within 10 deg of world z), its centre within 20 mm of the plate
+centre in xy, the jujube inside it; the base class adds an open gripper 3 cm clear of both. The
+last two stages hold whenever success does, so they latch no later than the success step.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from evovla_sb3.envs.base import SUCCESS_MIN_OPENING, DiscoverseEnv
+from evovla_sb3.envs.expert import OPEN, ExpertState
+from evovla_sb3.envs.ground_truth import Stage
+from evovla_sb3.envs.physics import Physics
+from evovla_sb3.envs.pick_place import PickPlace
+from evovla_sb3.envs.scene import SceneSpec
+
+JUJUBE_HALF = (0.021, 0.012, 0.0105)  # m, ellipsoid semi-axes (x long, y across the fingers)
+JUJUBE_MASS = 0.015  # kg
+CUP_RADIUS = 0.04  # m, outer radius of the wall
+CUP_WALL = 0.004  # m, wall thickness
+CUP_INNER = CUP_RADIUS - CUP_WALL  # m, inner radius (0.036)
+CUP_HEIGHT = 0.09  # m, bottom face to rim
+CUP_BOTTOM = 0.008  # m, thickness of the bottom disc
+N_WALL = 16  # wall boxes in the ring
+HANDLE_R = (0.038, 0.074)  # m, radial extent of the handle fin (towards -x)
+HANDLE_Z = (0.035, 0.088)  # m, height of the fin above the cup bottom
+HANDLE_THICK = 0.02  # m, fin thickness along y (the pinch width; grip force grows with it)
+CUP_MASS = {"bottom": 0.03, "wall": 0.002, "handle": 0.01}  # kg each (0.072 kg in all)
+CUP_SPEED = 0.5  # fraction of full speed while the cup hangs from its handle (less swing)
+PLATE_RADIUS, PLATE_THICK = 0.0705, 0.006  # m
+PLATE_XY = (0.33, 0.14)  # m, plate centre (static)
+NOMINAL_XY = {"jujube": (0.30, -0.16), "cup": (0.34, 0.0)}  # m, centres before randomization
+SHIFT = np.array([0.05, 0.025])  # m, uniform xy randomization half-range
+GRASP_HANDLE = (-0.058, 0.0, 0.06)  # m, TCP relative to the cup origin (its bottom centre), cup frame
+JUJUBE_GRASP_DZ = 0.004  # m, TCP above the jujube centre (keeps the pads off the table)
+DROP_CLEARANCE = 0.01  # m, jujube bottom above the rim at release
+CLEARANCE = 0.03  # m, gripper clearance of the rise stages (= the success clearance)
+XY_TOL = 0.02  # m, cup-to-plate success tolerance
+COLOURS = {"jujube": "0.55 0.12 0.08 1", "cup": "0.92 0.92 0.88 1", "plate": "0.55 0.70 0.85 1"}
+
+
+class _HandlePick(PickPlace):
+    """PickPlace whose grasp offset turns with the object (the handle yaws with the cup)."""
+
+    def grasp_point(self, phys: Physics) -> np.ndarray:
+        return phys.pos(self.obj) + phys.mat(self.obj) @ np.asarray(self.grasp_offset)
+
+
+def jujube_in_cup(ph: Physics) -> bool:
+    """Jujube centre inside the cup: within the inner radius, between the bottom and the rim."""
+    local = ph.mat("cup").T @ (ph.pos("jujube") - ph.pos("cup"))
+    return bool(np.hypot(local[0], local[1]) < CUP_INNER and 0.0 < local[2] < CUP_HEIGHT)
+
+
+class JujubeCupEnv(DiscoverseEnv):
+    """Jujube into the cup, cup onto the plate (``EvoVLA/JujubeCup-v0``); see :class:`DiscoverseEnv`."""
+
+    task_name = "jujube_cup"
+    instruction = "Put the jujube into the cup, then place the cup on the plate."
+    max_episode_steps = 400
+    object_names = ("jujube", "cup")
+
+    def scene(self) -> SceneSpec:
+        jx, jy = NOMINAL_XY["jujube"]
+        cx, cy = NOMINAL_XY["cup"]
+        rgba = COLOURS["cup"]
+        r_mid, half_h = CUP_RADIUS - CUP_WALL / 2, (CUP_HEIGHT - CUP_BOTTOM / 2) / 2
+        tangential = CUP_RADIUS * np.tan(np.pi / N_WALL)  # half-width closing the ring outside
+        walls = "".join(
+            f'<geom class="object" type="box" size="{CUP_WALL / 2} {tangential:.5f} {half_h}" '
+            f'pos="{r_mid * np.cos(a):.5f} {r_mid * np.sin(a):.5f} {CUP_BOTTOM / 2 + half_h}" '
+            f'euler="0 0 {a:.5f}" mass="{CUP_MASS["wall"]}" rgba="{rgba}"/>'
+            for a in 2 * np.pi * np.arange(N_WALL) / N_WALL
+        )
+        (r0, r1), (z0, z1) = HANDLE_R, HANDLE_Z
+        handle = (
+            f'<geom name="cup_handle" class="object" type="box" '
+            f'size="{(r1 - r0) / 2} {HANDLE_THICK / 2} {(z1 - z0) / 2}" '
+            f'pos="{-(r0 + r1) / 2} 0 {(z0 + z1) / 2}" mass="{CUP_MASS["handle"]}" rgba="{rgba}"/>'
+        )
+        ex, ey, ez = JUJUBE_HALF
+        px, py = PLATE_XY
+        objects = f"""
+    <body name="plate" pos="{px} {py} 0">
+      <geom class="fixture" type="cylinder" size="{PLATE_RADIUS} {PLATE_THICK / 2}"
+            pos="0 0 {PLATE_THICK / 2}" rgba="{COLOURS["plate"]}"/>
+    </body>
+    <body name="jujube" pos="{jx} {jy} {ez}"><freejoint/>
+      <geom class="object" type="ellipsoid" size="{ex} {ey} {ez}" mass="{JUJUBE_MASS}"
+            rgba="{COLOURS["jujube"]}"/>
+    </body>
+    <body name="cup" pos="{cx} {cy} 0"><freejoint/>
+      <geom class="object" type="cylinder" size="{CUP_RADIUS} {CUP_BOTTOM / 2}"
+            pos="0 0 {CUP_BOTTOM / 2}" mass="{CUP_MASS["bottom"]}" rgba="{rgba}"/>
+      {walls}
+      {handle}
+    </body>"""
+        return SceneSpec(objects=objects)
+
+    def randomize(self, rng: np.random.Generator) -> None:
+        for name, z in (("jujube", JUJUBE_HALF[2]), ("cup", 0.0)):
+            x, y = np.add(NOMINAL_XY[name], rng.uniform(-1.0, 1.0, 2) * SHIFT)
+            self.physics.set_free_pose(name, (x, y, z))
+
+    # -- the two moves -----------------------------------------------------------------------
+    def _jujube_move(self) -> PickPlace:
+        def above_rim(ph: Physics) -> np.ndarray:
+            return ph.pos("cup") + (0.0, 0.0, CUP_HEIGHT + DROP_CLEARANCE + JUJUBE_HALF[2])
+
+        return PickPlace(
+            "jujube", 2 * JUJUBE_HALF[1], above_rim, grasp_offset=(0.0, 0.0, JUJUBE_GRASP_DZ),
+            lift_height=0.10,
+        )
+
+    def _cup_move(self) -> PickPlace:
+        def on_plate(ph: Physics) -> np.ndarray:
+            return np.array([*PLATE_XY, PLATE_THICK])
+
+        return _HandlePick(
+            "cup", HANDLE_THICK, on_plate, grasp_offset=GRASP_HANDLE, rise_height=0.08,
+            place_tol=XY_TOL,
+        )
+
+    def ground_truth_stages(self) -> list[Stage]:
+        jujube, cup = self._jujube_move(), self._cup_move()
+        w = jujube.width
+
+        def dropped(ph: Physics) -> bool:  # let go over the cup's opening
+            left, right = ph.pads_touching("jujube")
+            local = ph.mat("cup").T @ (ph.pos("jujube") - ph.pos("cup"))
+            over = np.hypot(local[0], local[1]) < CUP_INNER
+            return bool(over and not (left or right) and ph.opening > w + 0.01)
+
+        def risen(ph: Physics) -> bool:  # jujube in the cup, gripper above the rim and clear
+            above = ph.tcp[2] > ph.pos("cup")[2] + CUP_HEIGHT
+            clear = ph.gripper_clearance(self.object_names) >= CLEARANCE
+            return jujube_in_cup(ph) and bool(above) and clear
+
+        def opened(ph: Physics) -> bool:  # cup on the plate, fingers off it and wide open
+            left, right = ph.pads_touching("cup")
+            return cup._placed(ph) and not (left or right) and ph.opening > SUCCESS_MIN_OPENING
+
+        j, c = jujube.stages(), cup.stages()
+        return [
+            *j[:7], Stage("jujube/release", dropped), Stage("jujube/rise", risen),
+            *c[:8], Stage("cup/open", opened), c[8],
+        ]
+
+    def expert_plan(self) -> list[ExpertState]:
+        cup = self._cup_move().expert_states()
+        for state in cup[4:7]:  # lift, carry, lower: gently, the handle grip is off-centre
+            state.speed = CUP_SPEED
+
+        def remember(ph, mem):
+            mem["cup/open"] = ph.tcp.copy()
+
+        open_wide = ExpertState(
+            "cup/open", lambda ph, mem: (mem["cup/open"], 0.0), lambda ph, steps: OPEN,
+            done_when="dwell", on_enter=remember,
+        )
+        return [*self._jujube_move().expert_states(), *cup[:8], open_wide, cup[8]]
+
+    def task_success(self) -> bool:
+        ph = self.physics
+        offset = ph.pos("cup")[:2] - np.asarray(PLATE_XY)
+        return ph.body_z_axis_up("cup") and np.hypot(*offset) < XY_TOL and jujube_in_cup(ph)

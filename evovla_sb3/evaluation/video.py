@@ -1,0 +1,39 @@
+"""MP4 recording of episodes: one file per camera, frames from the env's renderers."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import imageio.v2 as imageio
+import numpy as np
+
+CAMERAS = ("third_person", "wrist")
+
+
+class EpisodeRecorder:
+    """Collects both camera views each step and writes ``<stem>_<camera>.mp4`` on :meth:`save`.
+
+    Args:
+        out_dir: folder for the videos (created if missing).
+        size: frame height and width (px); 16-aligned sizes avoid ffmpeg resizing.
+        fps: playback rate; 20 matches the control rate.
+    """
+
+    def __init__(self, out_dir: str | Path, size: tuple[int, int] = (256, 256), fps: int = 20):
+        self.out_dir, self.size, self.fps = Path(out_dir), size, fps
+        self.frames: dict[str, list[np.ndarray]] = {c: [] for c in CAMERAS}
+
+    def capture(self, env) -> None:
+        base = env.unwrapped
+        for camera in CAMERAS:
+            self.frames[camera].append(base.render_camera(camera, self.size))
+
+    def save(self, stem: str) -> list[Path]:
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        paths = []
+        for camera, frames in self.frames.items():
+            path = self.out_dir / f"{stem}_{camera}.mp4"
+            imageio.mimwrite(path, frames, fps=self.fps, macro_block_size=16)
+            paths.append(path)
+            frames.clear()
+        return paths

@@ -1,0 +1,92 @@
+"""Scripted experts: success, stage order, state durations, idle baseline, bit-exact replay."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+from conftest import ALL_TASKS, run_expert
+
+from evovla_sb3.envs.expert import MIN_STATE_STEPS
+
+FAST_SEEDS = range(3)
+
+
+def _check_stage_order(infos, num_stages):
+    """stage_gt never decreases and stage_complete is always the prefix 0..stage_gt."""
+    previous = -1
+    for info in infos:
+        gt = info["stage_gt"]
+        assert gt >= previous
+        np.testing.assert_array_equal(info["stage_complete"], np.arange(num_stages) <= gt)
+        previous = gt
+
+
+def test_expert_succeeds_with_every_stage_in_order(task, make):
+    env = make(task)
+    for seed in FAST_SEEDS:
+        _, infos, _ = run_expert(env, seed)
+        assert infos[-1]["is_success"], f"{task} expert failed on seed {seed}"
+        assert len(infos) <= env.spec.max_episode_steps
+        assert infos[-1]["stage_gt"] == env.unwrapped.num_stages - 1
+        _check_stage_order(infos, env.unwrapped.num_stages)
+
+
+def test_every_expert_state_lasts_at_least_six_steps(task, make):
+    env = make(task)
+    _, infos, states = run_expert(env, seed=0)
+    runs = [(name, len(list(group))) for name, group in itertools.groupby(states)]
+    assert len(runs) == env.unwrapped.num_stages  # one expert state per ground-truth stage
+    assert [name for name, _ in runs] == env.unwrapped.stage_names
+    short = [(name, n) for name, n in runs if n < MIN_STATE_STEPS]
+    assert not short, f"states shorter than {MIN_STATE_STEPS} steps: {short}"
+
+
+def test_idle_policy_completes_no_stage(task, make):
+    env = make(task)
+    env.reset(seed=0)
+    idle = np.zeros(7)
+    idle[6] = 1.0
+    for _ in range(env.spec.max_episode_steps):
+        _, reward, terminated, truncated, info = env.step(idle)
+        if terminated or truncated:
+            break
+    assert truncated and not terminated
+    assert info["stage_gt"] == -1 and not info["stage_complete"].any()
+    assert not info["is_success"] and reward == 0.0
+
+
+def test_replaying_expert_actions_reproduces_episode_bit_for_bit(task, make):
+    env = make(task)
+    actions, infos, _ = run_expert(env, seed=11)
+    recorded = [env.reset(seed=11)[0]]
+    for action in actions:
+        recorded.append(env.step(action)[0])
+    replay = make(task)
+    obs, _ = replay.reset(seed=11)
+    for step, action in enumerate(actions):
+        for key in obs:
+            np.testing.assert_array_equal(obs[key], recorded[step][key])
+        obs, _, terminated, truncated, info = replay.step(action)
+        assert info["stage_gt"] == infos[step]["stage_gt"]
+    assert terminated and info["is_success"] == infos[-1]["is_success"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task_name", ALL_TASKS)
+def test_expert_success_rate_over_50_seeds(task_name, make):
+    env = make(task_name)
+    successes, lengths = [], []
+    for seed in range(50):
+        _, infos, _ = run_expert(env, seed)
+        successes.append(infos[-1]["is_success"])
+        lengths.append(len(infos))
+        if infos[-1]["is_success"]:
+            assert infos[-1]["stage_gt"] == env.unwrapped.num_stages - 1
+    rate = float(np.mean(successes))
+    print(
+        f"{task_name}: success {rate:.0%}, length median {np.median(lengths):.0f} "
+        f"[{min(lengths)}, {max(lengths)}]"
+    )
+    assert rate >= 0.95
