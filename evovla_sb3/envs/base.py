@@ -252,7 +252,7 @@ class DiscoverseEnv(gym.Env, ABC):
     def _success(self) -> bool:
         if not self.task_success() or self.physics.opening < SUCCESS_MIN_OPENING:
             return False
-        return self.physics.gripper_clearance(self.object_names) >= SUCCESS_CLEARANCE
+        return self.physics.gripper_clear(self.object_names, SUCCESS_CLEARANCE)
 
     def render_camera(self, camera: str, hw: tuple[int, int] | None = None) -> np.ndarray:
         """RGB frame ``(H, W, 3) uint8`` of ``camera`` (``third_person`` or ``wrist``).

@@ -117,13 +117,17 @@ class Physics:
                 return True
         return False
 
-    def gripper_clearance(self, names) -> float:
-        """Smallest distance (m) between any gripper geom and any geom of the bodies ``names``."""
-        fromto = np.zeros(6)
-        best = np.inf
-        for name in names:
-            for g in self.body_geoms(name):
-                for gg in self.gripper_geoms:
-                    dist = mujoco.mj_geomDistance(self.model, self.data, gg, int(g), 0.1, fromto)
-                    best = min(best, dist)
-        return float(best)
+    def gripper_clear(self, names, distance: float) -> bool:
+        """Every gripper geom (pads, palm) at least ``distance`` (m) from every geom of ``names``.
+
+        Asks MuJoCo with ``distmax = distance``. In MuJoCo 3.9 ``mj_geomDistance`` sometimes
+        reports 0 for box pairs closer than ``distmax`` but never errs on a pair farther apart
+        than it, so a yes/no question at exactly the threshold is answered correctly.
+        """
+        m, d = self.model, self.data
+        return all(
+            mujoco.mj_geomDistance(m, d, gg, int(g), distance, None) >= distance
+            for name in names
+            for g in self.body_geoms(name)
+            for gg in self.gripper_geoms
+        )

@@ -121,7 +121,7 @@ class PickPlace:
             # the same clearance as the success check, so a task's last stage and its success
             # land on the same step
             above = ph.tcp[2] > ph.pos(self.obj)[2]
-            return self._placed(ph) and bool(above) and ph.gripper_clearance([self.obj]) >= 0.03
+            return self._placed(ph) and bool(above) and ph.gripper_clear([self.obj], 0.03)
 
         preds = (approach, descend, close, secure, lift, carry, lower, release, rise)
         return [Stage(f"{p}/{n}", f) for n, f in zip(STATE_NAMES, preds)]

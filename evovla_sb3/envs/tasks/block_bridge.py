@@ -7,7 +7,7 @@ along y on either side of the arch (``BAR_TARGETS``), extending it into a bridge
 start in the near and far rows; three are stacked on each bar, grasped at yaw 90 deg (the wrist
 stays turned after the second bar). Every object's xy is shifted uniformly by up to ``SHIFT`` and
 its yaw by up to ``YAW_SHIFT``; the nominal layout keeps the open pads (1 cm thick, opening
-width + 30 mm) and the palm at least 7 mm clear of every neighbour under any shift.
+width + 30 mm) and the palm clear of every neighbour under any shift (>= 5 mm measured).
 
 Expert (79 states) and stages, one to one:
 
@@ -21,8 +21,9 @@ Expert (79 states) and stages, one to one:
 
 That is 2 + 8 x 9 + 5 = 79 states, 74 of which do work. Success: both bars within 15 mm of their
 targets in xy (6 mm in z), upright and aligned with y (10 deg); the cubes upright, within 15 mm
-of their bar's centre in xy and 6 mm of their stacking height. The last stage (``cube_b3/rise``)
-uses the success clearance, so it latches no later than the success step.
+of their bar's centre in xy and 6 mm of their stacking height. The last two stages
+(``cube_b3/release``, ``cube_b3/rise``) also hold whenever success does, and ``rise`` uses the
+success clearance, so the last stage latches no later than the success step.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from __future__ import annotations
 import numpy as np
 
 from evovla_sb3.envs.base import DiscoverseEnv
-from evovla_sb3.envs.expert import ExpertState, opening_command
+from evovla_sb3.envs.expert import OPEN, ExpertState, opening_command
 from evovla_sb3.envs.ground_truth import Stage
 from evovla_sb3.envs.physics import Physics
 from evovla_sb3.envs.pick_place import PickPlace
@@ -53,7 +54,7 @@ NOMINAL_XY = {
     "cube_b1": (0.26, -0.045), "cube_b2": (0.40, -0.165), "cube_b3": (0.40, -0.02),
 }
 STACKS = {"bar_a": ("cube_a1", "cube_a2", "cube_a3"), "bar_b": ("cube_b1", "cube_b2", "cube_b3")}
-SHIFT = np.array([0.008, 0.004])  # m, uniform xy randomization half-range
+SHIFT = np.array([0.01, 0.005])  # m, uniform xy randomization half-range
 YAW_SHIFT = 0.05  # rad, uniform yaw randomization half-range
 APPROACH = 0.05  # m, pre-grasp height above the grasp point
 RECENTRE_DROP = 0.015  # m, how far the recentring micro-adjustment lowers the TCP
@@ -95,7 +96,7 @@ class BlockBridgeEnv(DiscoverseEnv):
         )
         bodies = [arch]
         for name, (x, y) in NOMINAL_XY.items():
-            kind = "bar" if name.startswith("bar") else "cube"
+            kind = "bar" if name in STACKS else "cube"
             half = BAR_HALF if kind == "bar" else (CUBE / 2,) * 3
             mass = BAR_MASS if kind == "bar" else CUBE_MASS
             bodies.append(
@@ -107,11 +108,12 @@ class BlockBridgeEnv(DiscoverseEnv):
 
     def randomize(self, rng: np.random.Generator) -> None:
         for name, xy in NOMINAL_XY.items():
+            bar = name in STACKS
             x, y = np.add(xy, rng.uniform(-1.0, 1.0, 2) * SHIFT)
             # bars lie with their long axis (local y) along world x: a 90 deg turn about z
-            yaw = rng.uniform(-YAW_SHIFT, YAW_SHIFT) + (np.pi / 2 if name.startswith("bar") else 0)
-            z = BAR_HALF[2] if name.startswith("bar") else CUBE / 2
-            self.physics.set_free_pose(name, (x, y, z), (np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)))
+            yaw = rng.uniform(-YAW_SHIFT, YAW_SHIFT) + (np.pi / 2 if bar else 0.0)
+            quat = (np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2))
+            self.physics.set_free_pose(name, (x, y, BAR_HALF[2] if bar else CUBE / 2), quat)
 
     # -- the plan: moves, extra states and their stages ----------------------------------------
     def _moves(self) -> list[PickPlace]:
@@ -162,7 +164,7 @@ class BlockBridgeEnv(DiscoverseEnv):
         def done(ph: Physics) -> bool:
             return _hover(ph, SURVEY) and (not bars_placed or all(self._bar_ok(b) for b in STACKS))
 
-        state = ExpertState(name, lambda ph, mem: (SURVEY, yaw), lambda ph, steps: 1.0, tol=0.006)
+        state = ExpertState(name, lambda ph, mem: (SURVEY, yaw), lambda ph, steps: OPEN, tol=0.006)
         return state, Stage(name, done)
 
     def _script(self) -> list[tuple[ExpertState, Stage]]:
@@ -171,10 +173,15 @@ class BlockBridgeEnv(DiscoverseEnv):
         for i, move in enumerate(self._moves()):
             if i == 2:
                 script.append(self._hover_at_arch("bridge/inspect", np.pi / 2, bars_placed=True))
-            pairs = list(zip(move.expert_states(), move.stages()))
+            pairs = list(zip(move.expert_states(), move.stages(), strict=True))
             if NOMINAL_XY[move.obj][0] > ARCH_XY[0]:  # far row: recentre before descending
                 pairs.insert(1, self._recentre(move))
             script.extend(pairs)
+        # the last two stages also hold whenever success does, so they latch by the success step
+        for i in (-2, -1):
+            state, stage = script[i]
+            either = lambda ph, pred=stage.predicate: pred(ph) or self._success()  # noqa: E731
+            script[i] = (state, Stage(stage.name, either))
         return script
 
     def ground_truth_stages(self) -> list[Stage]:

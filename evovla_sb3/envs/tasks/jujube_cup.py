@@ -5,22 +5,23 @@ x) and a 90 mm cup with a handle start on the table; each one's xy is shifted un
 +-(0.05, 0.025) m (the DISCOVERSE randomization). The plate (141 mm across) is a static disc.
 
 The cup is built from primitives: a bottom disc and a ring of ``N_WALL`` wall boxes (hollow, inner
-radius 36 mm), with the handle a vertical fin sticking out towards the robot (-x), 8 mm thick
+radius 36 mm), with the handle a vertical tab sticking out towards the robot (-x), 18 mm thick
 along y, so that the top-down gripper at yaw 0 pinches it across its thickness.
 
 Expert (19 states) and stages, one to one:
 
 * 0-8, ``jujube/*``: the pick-and-place primitive, placing the jujube 10 mm above the rim over
   the cup centre. It drops in on release, so ``release`` and ``rise`` judge the drop instead of
-  a resting place: released over the cup's opening, then inside it with the gripper 3 cm clear
-  of jujube and cup (no stage can latch during the drop);
-* 9-18, ``cup/*``: the primitive on the handle (grasp point in the cup's frame) with the plate
-  as the place, plus ``cup/open`` between ``release`` and ``rise``: the fingers open fully
-  (> 5 cm, the success opening) before the gripper rises.
+  a resting place: let go over the cup's opening, then inside it with the gripper above the rim
+  and 3 cm clear of jujube and cup (which the drop alone cannot bring about);
+* 9-18, ``cup/*``: the primitive on the handle (grasp point in the cup's frame; lift, carry and
+  lower at half speed, carry and lower servoing the cup, which tilts a few degrees in the pinch)
+  with the plate as the place, plus ``cup/open`` between ``release`` and ``rise``: the fingers
+  open fully (> 5 cm, the success opening) before the gripper rises 15 cm.
 
 Success: cup upright (own z within 10 deg of world z), its centre within 20 mm of the plate
-centre in xy, the jujube inside it; the base class adds an open gripper 3 cm clear of both. The
-last two stages hold whenever success does, so they latch no later than the success step.
+centre in xy, the jujube inside it; the base class adds an open gripper 3 cm clear of both.
+``cup/open`` and ``cup/rise`` hold whenever success does, so they latch no later than success.
 """
 
 from __future__ import annotations
@@ -42,16 +43,20 @@ CUP_INNER = CUP_RADIUS - CUP_WALL  # m, inner radius (0.036)
 CUP_HEIGHT = 0.09  # m, bottom face to rim
 CUP_BOTTOM = 0.008  # m, thickness of the bottom disc
 N_WALL = 16  # wall boxes in the ring
-HANDLE_R = (0.038, 0.074)  # m, radial extent of the handle fin (towards -x)
-HANDLE_Z = (0.035, 0.088)  # m, height of the fin above the cup bottom
-HANDLE_THICK = 0.02  # m, fin thickness along y (the pinch width; grip force grows with it)
+HANDLE_R = (0.038, 0.074)  # m, radial extent of the handle tab (towards -x)
+HANDLE_Z = (0.035, 0.088)  # m, height of the tab above the cup bottom
+#: m, tab thickness along y: the pinch width. The grip force grows with it, but it must stay under
+#: 0.02 m so that PickPlace's release (opening w + 0.03) stays below the 0.05 m of ``cup/open``.
+HANDLE_THICK = 0.018
+#: the tab's contact: grippy and stiff, so the off-centre load creeps less in the pinch
+HANDLE_CONTACT = 'friction="2.0 0.02 0.002" solimp="0.99 0.999 0.001"'
 CUP_MASS = {"bottom": 0.03, "wall": 0.002, "handle": 0.01}  # kg each (0.072 kg in all)
 CUP_SPEED = 0.5  # fraction of full speed while the cup hangs from its handle (less swing)
 PLATE_RADIUS, PLATE_THICK = 0.0705, 0.006  # m
 PLATE_XY = (0.33, 0.14)  # m, plate centre (static)
-NOMINAL_XY = {"jujube": (0.30, -0.16), "cup": (0.34, 0.0)}  # m, centres before randomization
+NOMINAL_XY = {"jujube": (0.30, -0.16), "cup": (0.35, 0.0)}  # m, centres before randomization
 SHIFT = np.array([0.05, 0.025])  # m, uniform xy randomization half-range
-GRASP_HANDLE = (-0.058, 0.0, 0.06)  # m, TCP relative to the cup origin (its bottom centre), cup frame
+GRASP_HANDLE = (-0.058, 0.0, 0.06)  # m, TCP from the cup origin (bottom centre), cup frame
 JUJUBE_GRASP_DZ = 0.004  # m, TCP above the jujube centre (keeps the pads off the table)
 DROP_CLEARANCE = 0.01  # m, jujube bottom above the rim at release
 CLEARANCE = 0.03  # m, gripper clearance of the rise stages (= the success clearance)
@@ -60,10 +65,29 @@ COLOURS = {"jujube": "0.55 0.12 0.08 1", "cup": "0.92 0.92 0.88 1", "plate": "0.
 
 
 class _HandlePick(PickPlace):
-    """PickPlace whose grasp offset turns with the object (the handle yaws with the cup)."""
+    """PickPlace for an object held off-centre: the grasp offset turns with the object (the handle
+    yaws with the cup), and carry and lower follow the object's current in-hand offset, since
+    the pinch lets it tilt a few degrees while it hangs from its handle."""
 
     def grasp_point(self, phys: Physics) -> np.ndarray:
         return phys.pos(self.obj) + phys.mat(self.obj) @ np.asarray(self.grasp_offset)
+
+    def expert_states(self, prefix: str | None = None) -> list[ExpertState]:
+        states = super().expert_states(prefix)
+        key = f"{prefix or self.obj}/in_hand"  # the offset PickPlace records on entering carry
+
+        def tracking(target):
+            def follow(ph, mem):
+                pos, yaw = target(ph, mem)
+                return pos + (ph.tcp - ph.pos(self.obj)) - mem[key], yaw
+
+            return follow
+
+        for state in states[4:7]:  # lift, carry, lower: gently
+            state.speed = CUP_SPEED
+        for state in states[5:7]:  # carry, lower: servo the object, not the hand
+            state.target = tracking(state.target)
+        return states
 
 
 def jujube_in_cup(ph: Physics) -> bool:
@@ -73,7 +97,7 @@ def jujube_in_cup(ph: Physics) -> bool:
 
 
 class JujubeCupEnv(DiscoverseEnv):
-    """Jujube into the cup, cup onto the plate (``EvoVLA/JujubeCup-v0``); see :class:`DiscoverseEnv`."""
+    """Jujube into the cup, cup onto the plate (``EvoVLA/JujubeCup-v0``); see the base class."""
 
     task_name = "jujube_cup"
     instruction = "Put the jujube into the cup, then place the cup on the plate."
@@ -94,7 +118,7 @@ class JujubeCupEnv(DiscoverseEnv):
         )
         (r0, r1), (z0, z1) = HANDLE_R, HANDLE_Z
         handle = (
-            f'<geom name="cup_handle" class="object" type="box" '
+            f'<geom name="cup_handle" class="object" type="box" {HANDLE_CONTACT} '
             f'size="{(r1 - r0) / 2} {HANDLE_THICK / 2} {(z1 - z0) / 2}" '
             f'pos="{-(r0 + r1) / 2} 0 {(z0 + z1) / 2}" mass="{CUP_MASS["handle"]}" rgba="{rgba}"/>'
         )
@@ -128,7 +152,10 @@ class JujubeCupEnv(DiscoverseEnv):
             return ph.pos("cup") + (0.0, 0.0, CUP_HEIGHT + DROP_CLEARANCE + JUJUBE_HALF[2])
 
         return PickPlace(
-            "jujube", 2 * JUJUBE_HALF[1], above_rim, grasp_offset=(0.0, 0.0, JUJUBE_GRASP_DZ),
+            "jujube",
+            2 * JUJUBE_HALF[1],
+            above_rim,
+            grasp_offset=(0.0, 0.0, JUJUBE_GRASP_DZ),
             lift_height=0.10,
         )
 
@@ -136,8 +163,13 @@ class JujubeCupEnv(DiscoverseEnv):
         def on_plate(ph: Physics) -> np.ndarray:
             return np.array([*PLATE_XY, PLATE_THICK])
 
+        # a 15 cm rise keeps the final state >= 6 steps long before the 3 cm clearance is reached
         return _HandlePick(
-            "cup", HANDLE_THICK, on_plate, grasp_offset=GRASP_HANDLE, rise_height=0.08,
+            "cup",
+            HANDLE_THICK,
+            on_plate,
+            grasp_offset=GRASP_HANDLE,
+            rise_height=0.15,
             place_tol=XY_TOL,
         )
 
@@ -153,8 +185,9 @@ class JujubeCupEnv(DiscoverseEnv):
 
         def risen(ph: Physics) -> bool:  # jujube in the cup, gripper above the rim and clear
             above = ph.tcp[2] > ph.pos("cup")[2] + CUP_HEIGHT
-            clear = ph.gripper_clearance(self.object_names) >= CLEARANCE
-            return jujube_in_cup(ph) and bool(above) and clear
+            return (
+                jujube_in_cup(ph) and bool(above) and ph.gripper_clear(self.object_names, CLEARANCE)
+            )
 
         def opened(ph: Physics) -> bool:  # cup on the plate, fingers off it and wide open
             left, right = ph.pads_touching("cup")
@@ -162,21 +195,26 @@ class JujubeCupEnv(DiscoverseEnv):
 
         j, c = jujube.stages(), cup.stages()
         return [
-            *j[:7], Stage("jujube/release", dropped), Stage("jujube/rise", risen),
-            *c[:8], Stage("cup/open", opened), c[8],
+            *j[:7],
+            Stage("jujube/release", dropped),
+            Stage("jujube/rise", risen),
+            *c[:8],
+            Stage("cup/open", opened),
+            c[8],
         ]
 
     def expert_plan(self) -> list[ExpertState]:
         cup = self._cup_move().expert_states()
-        for state in cup[4:7]:  # lift, carry, lower: gently, the handle grip is off-centre
-            state.speed = CUP_SPEED
 
         def remember(ph, mem):
             mem["cup/open"] = ph.tcp.copy()
 
         open_wide = ExpertState(
-            "cup/open", lambda ph, mem: (mem["cup/open"], 0.0), lambda ph, steps: OPEN,
-            done_when="dwell", on_enter=remember,
+            "cup/open",
+            lambda ph, mem: (mem["cup/open"], 0.0),
+            lambda ph, steps: OPEN,
+            done_when="dwell",
+            on_enter=remember,
         )
         return [*self._jujube_move().expert_states(), *cup[:8], open_wide, cup[8]]
 
