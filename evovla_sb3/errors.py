@@ -21,3 +21,7 @@ class InvalidActionError(EvoVLAError, ValueError):
 
 class InvalidConfigError(EvoVLAError, ValueError):
     """A configuration value out of its documented range."""
+
+
+class RenderingError(EvoVLAError, RuntimeError):
+    """Offscreen rendering is unavailable (no EGL library, or MUJOCO_GL set too late)."""

@@ -19,6 +19,7 @@ Observation (a ``Dict``; which keys depends on ``obs_mode``):
 from __future__ import annotations
 
 import atexit
+import os
 import weakref
 from abc import ABC, abstractmethod
 from typing import Any, ClassVar
@@ -34,7 +35,12 @@ from evovla_sb3.envs.expert import ExpertState
 from evovla_sb3.envs.ground_truth import Stage, StageTracker
 from evovla_sb3.envs.physics import Physics
 from evovla_sb3.envs.scene import N_SUBSTEPS, SceneSpec, build_model
-from evovla_sb3.errors import InvalidActionError, InvalidConfigError, InvalidObsModeError
+from evovla_sb3.errors import (
+    InvalidActionError,
+    InvalidConfigError,
+    InvalidObsModeError,
+    RenderingError,
+)
 
 OBS_MODES = ("state", "pixels", "both")
 WORLD_BOUND = 5.0  # m, |position| bound of the observation space (the floor stops falls)
@@ -262,7 +268,16 @@ class DiscoverseEnv(gym.Env, ABC):
         hw = self.image_hw if hw is None else hw
         renderer = self._renderers.get(hw)
         if renderer is None:
-            renderer = self._renderers[hw] = mujoco.Renderer(self.model, *hw)
+            try:
+                renderer = mujoco.Renderer(self.model, *hw)
+            except mujoco.FatalError as err:
+                raise RenderingError(
+                    f"offscreen rendering failed ({err}). MUJOCO_GL is "
+                    f"{os.environ.get('MUJOCO_GL')!r}: set MUJOCO_GL=egl in the environment, or "
+                    "import evovla_sb3 before mujoco, and install an EGL library "
+                    "(Debian: libegl1 libegl-mesa0 libgl1-mesa-dri)."
+                ) from err
+            self._renderers[hw] = renderer
             _track_renderer_owner(self)
         renderer.update_scene(self.data, camera=camera)
         return renderer.render()

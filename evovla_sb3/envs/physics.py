@@ -28,6 +28,9 @@ class Physics:
         self.body_ids = {n: model.body(n).id for n in objects}
         self.free_qpos = {n: model.jnt_qposadr[model.body(n).jntadr[0]] for n in objects}
         self.free_dof = {n: model.jnt_dofadr[model.body(n).jntadr[0]] for n in objects}
+        self._state_idx = np.array(
+            [adr + k for n in objects for adr in [self.free_qpos[n]] for k in range(7)], dtype=int
+        )
         self.pad_geoms = (model.geom("pad_left").id, model.geom("pad_right").id)
         self.gripper_geoms = (*self.pad_geoms, model.geom("palm").id)
         # geom ids of each body (fixtures included), for contact and clearance queries
@@ -60,9 +63,7 @@ class Physics:
 
     def object_state(self, out: np.ndarray) -> np.ndarray:
         """Fill ``out`` (n_objects * 7) with each object's position and wxyz quaternion."""
-        for i, name in enumerate(self.objects):
-            adr = self.free_qpos[name]
-            out[7 * i : 7 * i + 7] = self.data.qpos[adr : adr + 7]
+        np.take(self.data.qpos, self._state_idx, out=out)
         return out
 
     def upright(self, name: str, tol_deg: float = 10.0) -> bool:

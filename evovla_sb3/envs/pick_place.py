@@ -1,4 +1,4 @@
-"""The pick-and-place primitive: nine expert states and the nine ground-truth stages aligned with them.
+"""The pick-and-place primitive: nine expert states and the nine stages that judge them.
 
 Stack, Jujube-Cup and Block Bridge are sequences of this primitive (plus a few task-specific
 states), so the expert's waypoints and the stage predicates that judge them are written once, from
@@ -29,11 +29,21 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from evovla_sb3.envs.expert import CLOSED, OPEN, ExpertState, opening_command
+from evovla_sb3.envs.expert import CLOSED, ExpertState, opening_command
 from evovla_sb3.envs.ground_truth import Stage
 from evovla_sb3.envs.physics import Physics
 
-STATE_NAMES = ("approach", "descend", "close", "secure", "lift", "carry", "lower", "release", "rise")
+STATE_NAMES = (
+    "approach",
+    "descend",
+    "close",
+    "secure",
+    "lift",
+    "carry",
+    "lower",
+    "release",
+    "rise",
+)
 GRIP_FORCE_MIN = 4.0  # N, summed finger actuator force that counts as a secure grasp
 
 
@@ -52,6 +62,8 @@ class PickPlace:
         lift_height: lift after grasping (m).
         carry_clearance: object bottom clearance above the place while carrying (m).
         rise_height: retreat after release (m).
+        rise_speed: fraction of full speed for the retreat; slow enough that the state lasts >= 6
+            steps before the 3 cm clearance of the final stage (and success) is reached.
         place_tol: xy tolerance (m) of the lower/release stages.
     """
 
@@ -65,6 +77,7 @@ class PickPlace:
     lift_height: float = 0.07
     carry_clearance: float = 0.03
     rise_height: float = 0.06
+    rise_speed: float = 0.3
     place_tol: float = 0.01
 
     # -- geometry ------------------------------------------------------------------------------
@@ -124,7 +137,7 @@ class PickPlace:
             return self._placed(ph) and bool(above) and ph.gripper_clear([self.obj], 0.03)
 
         preds = (approach, descend, close, secure, lift, carry, lower, release, rise)
-        return [Stage(f"{p}/{n}", f) for n, f in zip(STATE_NAMES, preds)]
+        return [Stage(f"{p}/{n}", f) for n, f in zip(STATE_NAMES, preds, strict=True)]
 
     # -- expert states ---------------------------------------------------------------------------
     def expert_states(self, prefix: str | None = None) -> list[ExpertState]:
@@ -163,8 +176,11 @@ class PickPlace:
         def lower_target(ph, mem):
             return placed_tcp(ph, mem) + (0.0, 0.0, 0.002), py
 
+        rising = {}  # this plan's opening at the start of the rise
+
         def rise_enter(ph, mem):
             mem[key + "rise"] = ph.tcp + (0.0, 0.0, self.rise_height)
+            rising["opening"] = ph.opening
 
         def ramp(start: float, end: float):
             def grip(ph, steps):
@@ -188,25 +204,43 @@ class PickPlace:
             above,
             ExpertState(f"{p}/descend", grasp_target, fixed(pre_open), tol=0.003),
             ExpertState(
-                f"{p}/close", hold, ramp(w + 0.03, w - 0.002), done_when="dwell",
+                f"{p}/close",
+                hold,
+                ramp(w + 0.03, w - 0.002),
+                done_when="dwell",
                 on_enter=remember_hold(gy),
             ),
             ExpertState(f"{p}/secure", hold, fixed(CLOSED), done_when="dwell"),
             ExpertState(
-                f"{p}/lift", lambda ph, mem: (mem[key + "lift"], gy), fixed(CLOSED),
-                tol=0.006, on_enter=lift_enter,
+                f"{p}/lift",
+                lambda ph, mem: (mem[key + "lift"], gy),
+                fixed(CLOSED),
+                tol=0.006,
+                on_enter=lift_enter,
             ),
             ExpertState(
-                f"{p}/carry", carry_target, fixed(CLOSED), tol=0.004, on_enter=carry_enter,
+                f"{p}/carry",
+                carry_target,
+                fixed(CLOSED),
+                tol=0.004,
+                on_enter=carry_enter,
                 max_steps=80,
             ),
             ExpertState(f"{p}/lower", lower_target, fixed(CLOSED), tol=0.003),
             ExpertState(
-                f"{p}/release", hold, ramp(w - 0.002, w + 0.03), done_when="dwell",
+                f"{p}/release",
+                hold,
+                ramp(w - 0.002, w + 0.03),
+                done_when="dwell",
                 on_enter=remember_hold(py),
             ),
             ExpertState(
-                f"{p}/rise", lambda ph, mem: (mem[key + "rise"], py), fixed(OPEN), tol=0.006,
-                on_enter=rise_enter, speed=0.3,
+                f"{p}/rise",
+                lambda ph, mem: (mem[key + "rise"], py),
+                # keep the fingers as they are: spreading them would reach the clearance too soon
+                lambda ph, steps: opening_command(rising["opening"]),
+                tol=0.006,
+                on_enter=rise_enter,
+                speed=self.rise_speed,
             ),
         ]

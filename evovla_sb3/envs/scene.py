@@ -44,7 +44,9 @@ def object_defaults() -> str:
     """Defaults for manipulated objects: they collide with the table, each other and the gripper."""
     return """
     <default class="object">
-      <geom contype="1" conaffinity="3" condim="4" friction="1.0 0.02 0.002"
+      <!-- condim 3: object-object and object-table contacts need no torsional friction; a
+           contact takes the larger condim of its pair, so grasps (pads: 4) keep it -->
+      <geom contype="1" conaffinity="3" condim="3" friction="1.0 0.02 0.002"
             solref="0.01 1" solimp="0.95 0.99 0.001" group="0"/>
     </default>
     <default class="fixture">
@@ -59,18 +61,19 @@ def build_xml(spec: SceneSpec, model_name: str = "discoverse_l") -> str:
     cam_pos, cam_axes = spec.third_person
     return f"""<mujoco model="{model_name}">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="{TIMESTEP}" integrator="implicitfast" cone="pyramidal" impratio="1">
+  <option timestep="{TIMESTEP}" integrator="implicitfast" cone="elliptic" impratio="1"
+          jacobian="sparse">
     <flag warmstart="enable"/>
   </option>
   <visual>
     <global offwidth="640" offheight="480"/>
-    <quality shadowsize="0" offsamples="0"/>
+    <!-- CPU rendering budget (measured, bench/env_throughput.py): no shadows, no multisampling,
+         coarse tessellation of round primitives, no textures: ~1.5x the frames of the defaults -->
+    <quality shadowsize="0" offsamples="0" numslices="12" numstacks="6"/>
     <headlight ambient="0.45 0.45 0.45" diffuse="0.5 0.5 0.5" specular="0 0 0"/>
   </visual>
   <asset>
-    <texture name="grid" type="2d" builtin="checker" width="64" height="64"
-             rgb1="0.62 0.55 0.45" rgb2="0.58 0.51 0.42"/>
-    <material name="table" texture="grid" texrepeat="8 8"/>
+    <material name="table" rgba="0.60 0.53 0.44 1" specular="0" shininess="0"/>
     {spec.assets}
   </asset>
   <default>
@@ -81,9 +84,12 @@ def build_xml(spec: SceneSpec, model_name: str = "discoverse_l") -> str:
   <worldbody>
     <light name="top" pos="0.3 0 1.5" dir="0 0 -1" diffuse="0.5 0.5 0.5" castshadow="false"/>
     <geom name="floor" type="plane" size="3 3 0.05" pos="0 0 {-TABLE_HEIGHT}" rgba="0.3 0.3 0.32 1"
-          contype="1" conaffinity="3"/>
+          contype="0" conaffinity="0"/>
     <geom name="table" type="box" size="{tx} {ty} {tz}" pos="{TABLE_CENTRE_X} 0 {-tz}"
-          material="table" contype="1" conaffinity="3" condim="3" friction="1.0 0.005 0.0001"/>
+          material="table" contype="0" conaffinity="0"/>
+    <!-- the table top collides as a plane: box-plane contacts cost a fraction of box-box ones -->
+    <geom name="table_top" type="plane" size="{tx} {ty} 0.05" pos="{TABLE_CENTRE_X} 0 0"
+          rgba="0 0 0 0" contype="1" conaffinity="3" condim="3" friction="1.0 0.005 0.0001"/>
     <camera name="third_person" pos="{cam_pos}" xyaxes="{cam_axes}" fovy="72"/>
     {arm.body}
     {spec.objects}

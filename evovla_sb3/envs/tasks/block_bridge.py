@@ -49,14 +49,21 @@ LINTEL_HALF = (0.015, 0.04, 0.006)  # m, half-extents of the lintel on the pilla
 BAR_TARGETS = {"bar_a": (0.33, 0.09), "bar_b": (0.33, -0.09)}
 #: m, nominal start xy; bars in the far row (x 0.40), cubes in the near (0.26) and far rows
 NOMINAL_XY = {
-    "bar_a": (0.40, 0.09), "bar_b": (0.40, -0.09),
-    "cube_a1": (0.26, 0.045), "cube_a2": (0.26, 0.135), "cube_a3": (0.40, 0.165),
-    "cube_b1": (0.26, -0.045), "cube_b2": (0.40, -0.165), "cube_b3": (0.40, -0.02),
+    "bar_a": (0.40, 0.09),
+    "bar_b": (0.40, -0.09),
+    "cube_a1": (0.26, 0.045),
+    "cube_a2": (0.26, 0.135),
+    "cube_a3": (0.40, 0.165),
+    "cube_b1": (0.26, -0.045),
+    "cube_b2": (0.40, -0.165),
+    "cube_b3": (0.40, -0.02),
 }
 STACKS = {"bar_a": ("cube_a1", "cube_a2", "cube_a3"), "bar_b": ("cube_b1", "cube_b2", "cube_b3")}
 SHIFT = np.array([0.01, 0.005])  # m, uniform xy randomization half-range
 YAW_SHIFT = 0.05  # rad, uniform yaw randomization half-range
 APPROACH = 0.05  # m, pre-grasp height above the grasp point
+FINAL_RISE_SPEED = 0.2  # of full speed: the last state still lasts >= 6 steps before success
+LAST_CUBE = STACKS["bar_b"][-1]
 RECENTRE_DROP = 0.015  # m, how far the recentring micro-adjustment lowers the TCP
 CUBE_GRASP_DZ = 0.004  # m, TCP above a cube's centre at grasp (keeps the pads off the cube below)
 SURVEY = np.array([0.33, 0.0, 0.12])  # m, TCP above the arch for survey/inspect
@@ -126,7 +133,10 @@ class BlockBridgeEnv(DiscoverseEnv):
 
         moves = [
             PickPlace(
-                bar, 2 * BAR_HALF[0], fixed(BAR_TARGETS[bar], BAR_HALF[2]), place_yaw=np.pi / 2,
+                bar,
+                2 * BAR_HALF[0],
+                fixed(BAR_TARGETS[bar], BAR_HALF[2]),
+                place_yaw=np.pi / 2,
                 approach_height=APPROACH,
             )
             for bar in STACKS
@@ -134,10 +144,16 @@ class BlockBridgeEnv(DiscoverseEnv):
         for bar, cubes in STACKS.items():
             below, dz = bar, BAR_HALF[2] + CUBE / 2
             for cube in cubes:
+                last = cube == LAST_CUBE
                 moves.append(
                     PickPlace(
-                        cube, CUBE, on(below, dz), grasp_offset=(0.0, 0.0, CUBE_GRASP_DZ),
-                        grasp_yaw=np.pi / 2, approach_height=APPROACH,
+                        cube,
+                        CUBE,
+                        on(below, dz),
+                        grasp_offset=(0.0, 0.0, CUBE_GRASP_DZ),
+                        grasp_yaw=np.pi / 2,
+                        approach_height=APPROACH,
+                        rise_speed=FINAL_RISE_SPEED if last else 0.3,
                     )
                 )
                 below, dz = cube, CUBE
@@ -199,8 +215,6 @@ class BlockBridgeEnv(DiscoverseEnv):
 
     def task_success(self) -> bool:
         ph = self.physics
-        if not all(ph.upright(n) for n in self.object_names):
-            return False
         for bar, cubes in STACKS.items():
             if not self._bar_ok(bar):
                 return False
@@ -208,6 +222,6 @@ class BlockBridgeEnv(DiscoverseEnv):
             for level, cube in enumerate(cubes):
                 d = ph.pos(cube) - base
                 height = BAR_HALF[2] + CUBE / 2 + level * CUBE
-                if np.hypot(d[0], d[1]) > XY_TOL or abs(d[2] - height) > Z_TOL:
+                if abs(d[2] - height) > Z_TOL or np.hypot(d[0], d[1]) > XY_TOL:
                     return False
-        return True
+        return all(ph.upright(n) for n in self.object_names)  # last: the costliest check

@@ -221,4 +221,4 @@ class JujubeCupEnv(DiscoverseEnv):
     def task_success(self) -> bool:
         ph = self.physics
         offset = ph.pos("cup")[:2] - np.asarray(PLATE_XY)
-        return ph.body_z_axis_up("cup") and np.hypot(*offset) < XY_TOL and jujube_in_cup(ph)
+        return np.hypot(*offset) < XY_TOL and ph.body_z_axis_up("cup") and jujube_in_cup(ph)
