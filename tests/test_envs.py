@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 
@@ -158,3 +159,31 @@ def test_unstable_simulation_truncates_with_last_finite_obs(make, tmp_path, monk
 def test_registered_ids():
     for env_id, _, _ in TASKS.values():
         assert env_id in gym.registry
+
+
+def test_rendering_without_gl_backend_raises_actionable_error():
+    code = (
+        "import evovla_sb3, gymnasium as gym\n"
+        "from evovla_sb3.errors import RenderingError\n"
+        "try:\n"
+        "    gym.make('EvoVLA/Stack-v0', obs_mode='pixels').reset(seed=0)\n"
+        "except RenderingError as err:\n"
+        "    print('RenderingError:', err)\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "DISPLAY"}
+    env["MUJOCO_GL"] = "glfw"  # no display here: GLFW cannot create a context
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    assert "RenderingError:" in out.stdout, out.stderr
+    assert "MUJOCO_GL=egl" in out.stdout
+
+
+def test_observations_stay_in_space_under_extreme_actions(task, make):
+    env = make(task)
+    obs, _ = env.reset(seed=2)
+    rng = np.random.default_rng(2)
+    for step in range(150):
+        action = np.sign(rng.uniform(-1, 1, 7))  # saturated commands push every joint limit
+        obs, _, terminated, truncated, _ = env.step(action)
+        assert env.observation_space.contains(obs), f"step {step}"
+        if terminated or truncated:
+            obs, _ = env.reset(seed=step)

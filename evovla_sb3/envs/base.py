@@ -43,7 +43,8 @@ from evovla_sb3.errors import (
 )
 
 OBS_MODES = ("state", "pixels", "both")
-WORLD_BOUND = 5.0  # m, |position| bound of the observation space (the floor stops falls)
+WORLD_BOUND = 5.0  # m, |position| bound of the observation space (the table plane stops falls)
+SOFT_LIMIT_MARGIN = 0.05  # rad or m beyond a joint limit that the observation space admits
 PROPRIO_DIM = 14
 SUCCESS_CLEARANCE = 0.03  # m, gripper-to-object distance required for success
 SUCCESS_MIN_OPENING = 0.05  # m, the gripper counts as open above this pad-to-pad opening
@@ -99,8 +100,12 @@ def _pose_space(n: int) -> spaces.Box:
 
 
 def _proprio_space() -> spaces.Box:
-    low = np.concatenate([JOINT_LIMITS[:, 0], [0.0], [-WORLD_BOUND] * 3, [-1.0] * 4])
-    high = np.concatenate([JOINT_LIMITS[:, 1], [2 * FINGER_STROKE], [WORLD_BOUND] * 3, [1.0] * 4])
+    # MuJoCo joint limits are soft constraints: the angles can pass them by a little
+    m = SOFT_LIMIT_MARGIN
+    low = np.concatenate([JOINT_LIMITS[:, 0] - m, [-m], [-WORLD_BOUND] * 3, [-1.0] * 4])
+    high = np.concatenate(
+        [JOINT_LIMITS[:, 1] + m, [2 * FINGER_STROKE + m], [WORLD_BOUND] * 3, [1.0] * 4]
+    )
     return spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
 
 
