@@ -5,7 +5,7 @@ from __future__ import annotations
 import typer
 
 from evovla_sb3 import __version__
-from evovla_sb3.cli import evaluate
+from evovla_sb3.cli import evaluate, stages
 
 app = typer.Typer(
     name="evovla",
@@ -15,6 +15,7 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 app.command("eval")(evaluate.eval_command)
+app.add_typer(stages.app, name="stages")
 
 
 def _version(value: bool) -> None:

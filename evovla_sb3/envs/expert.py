@@ -78,23 +78,64 @@ class ExpertState:
     extra_done: Callable[[Physics, dict], bool] | None = field(default=None)
 
 
+@dataclass(frozen=True)
+class Pacing:
+    """Random pacing of an expert, drawn per state: a speed factor and extra dwell at the target.
+
+    Demonstrations with random pacing keep the expert's states but change how long each lasts, so
+    that stage discovery cannot lean on the scripted expert's regular timing.
+
+    Args:
+        speed: range of the factor applied to each state's translation speed, within (0, 1].
+        extra_dwell: inclusive range of extra steps held at each state's target before moving on.
+    """
+
+    speed: tuple[float, float] = (0.6, 1.0)
+    extra_dwell: tuple[int, int] = (0, 3)
+
+    def __post_init__(self):
+        lo, hi = self.speed
+        if not 0.0 < lo <= hi <= 1.0:
+            raise ValueError(f"Pacing.speed={self.speed} must satisfy 0 < low <= high <= 1")
+        if not 0 <= self.extra_dwell[0] <= self.extra_dwell[1]:
+            raise ValueError(f"Pacing.extra_dwell={self.extra_dwell} must be 0 <= low <= high")
+
+
 class ScriptedExpert:
     """Runs a task's expert plan on an env; call :meth:`act` once per control step.
 
     Args:
         env: a Discoverse-L env (the unwrapped one is used; the expert reads its physics).
+        pacing: ``None`` for the regular expert, or a :class:`Pacing` to randomize each state.
+        rng: the generator pacing draws from (required with ``pacing``); seed it per episode.
     """
 
-    def __init__(self, env):
+    def __init__(self, env, pacing: Pacing | None = None, rng: np.random.Generator | None = None):
+        if pacing is not None and rng is None:
+            raise ValueError("ScriptedExpert(pacing=...) needs a seeded rng=np.random.Generator")
         self.env = env.unwrapped
+        self.pacing, self.rng = pacing, rng
         self.plan: list[ExpertState] = []
         self.reset()
 
-    def reset(self) -> None:
-        """Start the plan over; call after ``env.reset()``."""
+    def reset(self, rng: np.random.Generator | None = None) -> None:
+        """Start the plan over; call after ``env.reset()`` (with a fresh ``rng`` for pacing)."""
+        if rng is not None:
+            self.rng = rng
         self.plan = self.env.expert_plan()
         self.index, self.steps, self.memory = 0, 0, {}
         self._entered = False
+        self._speed, self._extra, self._held = 1.0, 0, 0
+
+    def _enter(self, state: ExpertState, phys: Physics) -> None:
+        if state.on_enter is not None:
+            state.on_enter(phys, self.memory)
+        self._entered, self._held = True, 0
+        if self.pacing is not None:
+            self._speed = float(self.rng.uniform(*self.pacing.speed))
+            self._extra = int(
+                self.rng.integers(self.pacing.extra_dwell[0], self.pacing.extra_dwell[1] + 1)
+            )
 
     @property
     def state_name(self) -> str:
@@ -113,6 +154,9 @@ class ScriptedExpert:
             done = err < state.tol and rot < 0.05
         if done and state.extra_done is not None:
             done = state.extra_done(phys, self.memory)
+        if done and self._held < self._extra:  # paced: linger at the target a little longer
+            self._held += 1
+            return False
         return done
 
     def act(self) -> np.ndarray:
@@ -121,9 +165,7 @@ class ScriptedExpert:
         while self.index < len(self.plan):
             state = self.plan[self.index]
             if not self._entered:
-                if state.on_enter is not None:
-                    state.on_enter(phys, self.memory)
-                self._entered = True
+                self._enter(state, phys)
             pos, yaw = state.target(phys, self.memory)
             if self._advance_if_done(state, phys, pos, yaw):
                 self.index, self.steps, self._entered = self.index + 1, 0, False
@@ -135,7 +177,8 @@ class ScriptedExpert:
             return action
         self.steps += 1
         action = np.empty(7)
-        action[:3] = np.clip((pos - phys.tcp) / MAX_TRANSLATION, -state.speed, state.speed)
+        speed = state.speed * self._speed
+        action[:3] = np.clip((pos - phys.tcp) / MAX_TRANSLATION, -speed, speed)
         action[3:6] = np.clip(
             rotation_error(yaw_down(yaw), phys.arm.tcp_mat) / MAX_ROTATION, -1.0, 1.0
         )

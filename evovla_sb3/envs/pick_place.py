@@ -11,12 +11,12 @@ k     state      expert does                                        stage comple
 0     approach   TCP to ``approach_height`` above the grasp point    TCP within 12 mm of that point
 1     descend    TCP down to the grasp point                         TCP within 8 mm of it
 2     close      fingers ramp closed onto the object's width        pads within 4 mm of the width
-3     secure     fingers squeeze (full grip force)                  both pads touch, force > 4 N
-4     lift       TCP up by ``lift_height``                           object 5 cm above its start
+3     secure     fingers squeeze, ramping the grip force up          both pads touch, force high
+4     lift       TCP up by ``lift_height``                           object 1 cm short of that
 5     carry      object above its place position                     object within 12 mm in xy
 6     lower      object down onto its place                          object within 6 mm of place
-7     release    fingers ramp open                                  no pad contact, open
-8     rise       TCP up by ``rise_height``, slowly (6 mm/step)      gripper 3 cm clear of it
+7     release    fingers ramp open                                  no pad contact, open 2.5 cm
+8     rise       TCP up by ``rise_height``, slowly                   80% risen, 3 cm clear of it
 ====  =========  =================================================  ==============================
 
 Positions are world-frame metres; yaws are radians about world z.
@@ -29,7 +29,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from evovla_sb3.envs.expert import CLOSED, ExpertState, opening_command
+from evovla_sb3.envs.arm import FINGER_KP
+from evovla_sb3.envs.expert import (
+    CLOSED,
+    ExpertState,
+    opening_command,
+    rotation_error,
+    yaw_down,
+)
 from evovla_sb3.envs.ground_truth import Stage
 from evovla_sb3.envs.physics import Physics
 
@@ -44,7 +51,10 @@ STATE_NAMES = (
     "release",
     "rise",
 )
-GRIP_FORCE_MIN = 4.0  # N, summed finger actuator force that counts as a secure grasp
+SQUEEZE_DEPTH = 0.024  # m, how far below the object's width the secure state drives the fingers
+#: fraction of the full squeeze force (FINGER_KP x depth) that counts as a secure grasp: reached
+#: late in the secure state's ramp, so the stage ends about when the expert's state does
+GRIP_FORCE_FRACTION = 0.75
 
 
 @dataclass(frozen=True)
@@ -65,6 +75,7 @@ class PickPlace:
         rise_speed: fraction of full speed for the retreat; slow enough that the state lasts >= 6
             steps before the 3 cm clearance of the final stage (and success) is reached.
         place_tol: xy tolerance (m) of the lower/release stages.
+        final: the task's last move: its rise stage completes at the success clearance alone.
     """
 
     obj: str
@@ -79,6 +90,7 @@ class PickPlace:
     rise_height: float = 0.06
     rise_speed: float = 0.3
     place_tol: float = 0.01
+    final: bool = False
 
     # -- geometry ------------------------------------------------------------------------------
     def grasp_point(self, phys: Physics) -> np.ndarray:
@@ -94,6 +106,11 @@ class PickPlace:
 
     def _grip_force(self, phys: Physics) -> float:
         return float(np.abs(phys.data.actuator_force[phys.arm.finger_act]).sum())
+
+    @property
+    def _secure_force(self) -> float:
+        """Summed finger force (N) that marks a secure grasp of this object."""
+        return GRIP_FORCE_FRACTION * FINGER_KP * min(self.width, SQUEEZE_DEPTH)
 
     # -- ground-truth stages ---------------------------------------------------------------------
     def stages(self, prefix: str | None = None) -> list[Stage]:
@@ -113,27 +130,32 @@ class PickPlace:
             return bool(near and ph.opening < w + 0.004)
 
         def secure(ph: Physics) -> bool:
-            return ph.grasped(self.obj) and self._grip_force(ph) > GRIP_FORCE_MIN
+            return ph.grasped(self.obj) and self._grip_force(ph) > self._secure_force
 
         def lift(ph: Physics) -> bool:
-            risen = ph.pos(self.obj)[2] > ph.initial_pos[self.obj][2] + 0.05
-            return bool(risen and ph.grasped(self.obj))
+            lifted = ph.initial_pos[self.obj][2] + self.lift_height - 0.01
+            return bool(ph.pos(self.obj)[2] > lifted and ph.grasped(self.obj))
 
         def carry(ph: Physics) -> bool:
             delta = ph.pos(self.obj) - self.place(ph)
-            return bool(np.hypot(delta[0], delta[1]) < 0.012 and delta[2] > 0.01)
+            above = np.hypot(delta[0], delta[1]) < 0.012 and delta[2] > 0.01
+            if above and self.place_yaw is not None:  # a turned object must also be aligned
+                turn = rotation_error(yaw_down(self.place_yaw), ph.arm.tcp_mat)
+                above = np.linalg.norm(turn) < 0.1
+            return bool(above)
 
         def lower(ph: Physics) -> bool:
             return self._placed(ph) and ph.grasped(self.obj)
 
         def release(ph: Physics) -> bool:
             left, right = ph.pads_touching(self.obj)
-            return self._placed(ph) and not (left or right) and ph.opening > w + 0.01
+            return self._placed(ph) and not (left or right) and ph.opening > w + 0.025
 
         def rise(ph: Physics) -> bool:
-            # the same clearance as the success check, so a task's last stage and its success
-            # land on the same step
-            above = ph.tcp[2] > ph.pos(self.obj)[2]
+            # a task's last rise uses only the success clearance, so that its last stage and its
+            # success land on the same step; the others also want most of the rise done
+            height = self.grasp_offset[2] + (0.0 if self.final else 0.8 * self.rise_height)
+            above = ph.tcp[2] > ph.pos(self.obj)[2] + height
             return self._placed(ph) and bool(above) and ph.gripper_clear([self.obj], 0.03)
 
         preds = (approach, descend, close, secure, lift, carry, lower, release, rise)
@@ -210,7 +232,7 @@ class PickPlace:
                 done_when="dwell",
                 on_enter=remember_hold(gy),
             ),
-            ExpertState(f"{p}/secure", hold, fixed(CLOSED), done_when="dwell"),
+            ExpertState(f"{p}/secure", hold, ramp(w - 0.002, w - SQUEEZE_DEPTH), done_when="dwell"),
             ExpertState(
                 f"{p}/lift",
                 lambda ph, mem: (mem[key + "lift"], gy),

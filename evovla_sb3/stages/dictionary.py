@@ -156,7 +156,7 @@ def from_json(data: dict, path: str | Path | None = None) -> StageDictionary:
             raise StageDictionaryError(path, key, "triplets", "each stage must be an object")
         parsed.append(Triplet(*(_require_str(entry, f, path, key) for f in TRIPLET_FIELDS)))
     num = data.get("num_stages", len(parsed))
-    if not isinstance(num, int) or num != len(parsed):
+    if not isinstance(num, int) or isinstance(num, bool) or num != len(parsed):
         raise StageDictionaryError(
             path, None, "num_stages", f"is {num!r} but 'triplets' holds {len(parsed)} stages"
         )
@@ -174,7 +174,12 @@ def from_json(data: dict, path: str | Path | None = None) -> StageDictionary:
                 raise StageDictionaryError(path, key, "targets", "must be an object name string")
         targets = [raw.get(key) for key in keys]
     boundaries = {}
-    for demo, ends in (data.get("boundaries") or {}).items():
+    raw_boundaries = data.get("boundaries") or {}
+    if not isinstance(raw_boundaries, dict):
+        raise StageDictionaryError(
+            path, None, "boundaries", "must map demo ids to lists of end steps"
+        )
+    for demo, ends in raw_boundaries.items():
         if not isinstance(ends, list) or len(ends) != len(parsed):
             raise StageDictionaryError(
                 path,
@@ -183,7 +188,7 @@ def from_json(data: dict, path: str | Path | None = None) -> StageDictionary:
                 f"must list one end step per stage ({len(parsed)} integers)",
             )
         for k, (a, b) in enumerate(zip([-1, *ends[:-1]], ends, strict=True)):
-            if not isinstance(b, int) or b <= a:
+            if not isinstance(b, int) or isinstance(b, bool) or b <= a:
                 raise StageDictionaryError(
                     path,
                     f"stage_{k}",

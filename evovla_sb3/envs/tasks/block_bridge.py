@@ -154,6 +154,7 @@ class BlockBridgeEnv(DiscoverseEnv):
                         grasp_yaw=np.pi / 2,
                         approach_height=APPROACH,
                         rise_speed=FINAL_RISE_SPEED if last else 0.3,
+                        final=last,
                     )
                 )
                 below, dz = cube, CUBE

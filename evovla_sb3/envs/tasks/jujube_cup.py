@@ -171,6 +171,7 @@ class JujubeCupEnv(DiscoverseEnv):
             grasp_offset=GRASP_HANDLE,
             rise_height=0.15,
             place_tol=XY_TOL,
+            final=True,
         )
 
     def ground_truth_stages(self) -> list[Stage]:

@@ -56,7 +56,10 @@ class StackEnv(DiscoverseEnv):
         def on(base):
             return lambda ph: ph.pos(base) + (0.0, 0.0, CUBE)
 
-        return [PickPlace("cube_b", CUBE, on("cube_a")), PickPlace("cube_c", CUBE, on("cube_b"))]
+        return [
+            PickPlace("cube_b", CUBE, on("cube_a")),
+            PickPlace("cube_c", CUBE, on("cube_b"), final=True),
+        ]
 
     def ground_truth_stages(self):
         return [stage for move in self._moves() for stage in move.stages()]

@@ -1,0 +1,187 @@
+"""Demonstration folders: layout, manifest, and loaders for what trains and what only evaluates.
+
+A demonstration folder (``--out`` of ``evovla demos collect``, ``--demos`` everywhere else) is a
+Minari dataset root::
+
+    DIR/
+      manifest.json                  task, seed, episodes, pacing, image size, dataset id
+      evovla/<task>/<name>-v0/       the Minari dataset: observations (image, wrist_image,
+                                     proprio, state), actions, rewards, terminations,
+                                     truncations, infos (is_success, unstable), per-episode seeds
+      videos/episode_0000_third_person.mp4, episode_0000_wrist.mp4, ...
+      eval_only/stages.json          ground-truth stage names       } evaluation only: nothing
+      eval_only/episode_0000.npz     stage_gt, stage_complete       } that trains reads these
+      stats.json                     written by ``evovla demos stats``
+
+:func:`load_demos` reads only the Minari dataset; :func:`load_ground_truth` reads only
+``eval_only/`` and is for evaluation code (recall, hallucination rate). Deleting ``eval_only/``
+changes nothing that discovery, calibration, BC or training produce.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from evovla_sb3.errors import EvoVLAError
+
+MANIFEST = "manifest.json"
+EVAL_ONLY = "eval_only"
+VIDEOS = "videos"
+CAMERAS = ("third_person", "wrist")
+PACINGS = ("fixed", "random")
+
+
+class DemosError(EvoVLAError, ValueError):
+    """A demonstration folder that is missing, incomplete or does not match the request."""
+
+
+@dataclass(frozen=True)
+class Manifest:
+    """What a demonstration folder holds; written when a collection starts and when it ends."""
+
+    task: str
+    episodes: int
+    seed: int
+    pacing: str
+    image_size: int
+    dataset_id: str
+    complete: bool = False
+
+    def request(self) -> dict:
+        """The fields that define the collection (everything but its progress)."""
+        data = asdict(self)
+        data.pop("complete")
+        return data
+
+    def write(self, root: Path) -> None:
+        tmp = root / (MANIFEST + ".tmp")
+        tmp.write_text(json.dumps(asdict(self), indent=2) + "\n")
+        tmp.replace(root / MANIFEST)
+
+    @classmethod
+    def read(cls, root: Path) -> Manifest | None:
+        path = Path(root) / MANIFEST
+        if not path.exists():
+            return None
+        try:
+            return cls(**json.loads(path.read_text()))
+        except (json.JSONDecodeError, TypeError) as err:
+            raise DemosError(
+                f"{path} is not a valid manifest ({err}); delete the folder and collect again"
+            ) from err
+
+
+def dataset_id(task: str, pacing: str) -> str:
+    """Minari id of a task's expert demonstrations, e.g. ``evovla/stack/expert-v0``."""
+    name = "expert" if pacing == "fixed" else f"expert-{pacing}"
+    return f"evovla/{task}/{name}-v0"
+
+
+@dataclass
+class Demo:
+    """One demonstration as training code sees it (no ground truth)."""
+
+    index: int
+    seed: int
+    observations: dict[str, np.ndarray]  # (T + 1, ...) per key
+    actions: np.ndarray  # (T, 7)
+    rewards: np.ndarray  # (T,)
+    terminations: np.ndarray  # (T,)
+    truncations: np.ndarray  # (T,)
+
+    def __len__(self) -> int:
+        return len(self.actions)
+
+
+@dataclass
+class GroundTruth:
+    """Evaluation-only stage data of one demonstration."""
+
+    index: int
+    stage_names: list[str]
+    stage_gt: np.ndarray  # (T + 1,) furthest stage completed after each step (reset first)
+
+    def stage_ends(self) -> list[int | None]:
+        """Per stage, the last step (0-based action index) of its segment, None if never done."""
+        ends: list[int | None] = []
+        for k in range(len(self.stage_names)):
+            hit = np.flatnonzero(self.stage_gt[1:] >= k)
+            ends.append(int(hit[0]) if hit.size else None)
+        return ends
+
+
+def read_manifest(root: str | Path) -> Manifest:
+    """The manifest of a complete demonstration folder, or a :class:`DemosError` saying why not."""
+    root = Path(root)
+    if not root.is_dir():
+        raise DemosError(
+            f"demonstration folder {root} does not exist; create it with "
+            "`evovla demos collect --task T --out DIR`"
+        )
+    manifest = Manifest.read(root)
+    if manifest is None:
+        raise DemosError(
+            f"{root} holds no {MANIFEST}: it is not a demonstration folder "
+            "(create one with `evovla demos collect`)"
+        )
+    if not manifest.complete:
+        raise DemosError(
+            f"{root} is an unfinished collection; rerun the same "
+            "`evovla demos collect` command to finish it"
+        )
+    return manifest
+
+
+def dataset_path(root: str | Path, manifest: Manifest) -> Path:
+    return Path(root) / manifest.dataset_id
+
+
+def iter_demos(root: str | Path) -> Iterator[Demo]:
+    """Yield the demonstrations of a folder in order (training view: no ground truth)."""
+    import minari  # heavy import, only when demos are read
+
+    manifest = read_manifest(root)
+    dataset = minari.MinariDataset(dataset_path(root, manifest) / "data")
+    seeds = [m.get("seed") for m in dataset.storage.get_episode_metadata(dataset.episode_indices)]
+    for episode, seed in zip(dataset.iterate_episodes(), seeds, strict=True):
+        yield Demo(
+            index=int(episode.id),
+            seed=int(seed),
+            observations={k: np.asarray(v) for k, v in episode.observations.items()},
+            actions=np.asarray(episode.actions),
+            rewards=np.asarray(episode.rewards),
+            terminations=np.asarray(episode.terminations),
+            truncations=np.asarray(episode.truncations),
+        )
+
+
+def load_demos(root: str | Path) -> list[Demo]:
+    """All demonstrations of a folder (training view: no ground truth)."""
+    return list(iter_demos(root))
+
+
+def load_ground_truth(root: str | Path) -> list[GroundTruth]:
+    """Evaluation-only stage data of every demonstration; never call this from training code."""
+    manifest = read_manifest(root)
+    folder = Path(root) / EVAL_ONLY
+    names_file = folder / "stages.json"
+    if not names_file.exists():
+        raise DemosError(
+            f"{folder} holds no ground truth (stages.json is missing); it is needed "
+            "only for evaluation: recollect the demos to restore it"
+        )
+    names = json.loads(names_file.read_text())
+    out = []
+    for i in range(manifest.episodes):
+        with np.load(folder / f"episode_{i:04d}.npz") as data:
+            out.append(GroundTruth(i, names, data["stage_gt"]))
+    return out
+
+
+def video_path(root: str | Path, index: int, camera: str = "third_person") -> Path:
+    return Path(root) / VIDEOS / f"episode_{index:04d}_{camera}.mp4"
