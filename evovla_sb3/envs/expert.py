@@ -131,11 +131,19 @@ class ScriptedExpert:
         if state.on_enter is not None:
             state.on_enter(phys, self.memory)
         self._entered, self._held = True, 0
+        self._speed = 1.0
         if self.pacing is not None:
             self._speed = float(self.rng.uniform(*self.pacing.speed))
             self._extra = int(
                 self.rng.integers(self.pacing.extra_dwell[0], self.pacing.extra_dwell[1] + 1)
             )
+        if state.done_when == "reached":
+            # Time-scale short moves to fill the minimum state duration: the arm then arrives as
+            # the state ends instead of idling at the target, so the physical event that ends
+            # the stage and the state boundary coincide.
+            pos, _ = state.target(phys, self.memory)
+            spread = np.linalg.norm(pos - phys.tcp) / (MIN_STATE_STEPS * MAX_TRANSLATION)
+            self._speed = min(self._speed, max(spread / state.speed, 0.05))
 
     @property
     def state_name(self) -> str:

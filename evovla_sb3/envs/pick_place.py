@@ -107,6 +107,11 @@ class PickPlace:
     def _grip_force(self, phys: Physics) -> float:
         return float(np.abs(phys.data.actuator_force[phys.arm.finger_act]).sum())
 
+    @staticmethod
+    def _aligned(phys: Physics, yaw: float, tol: float = 0.1) -> bool:
+        """The gripper points down at ``yaw`` within ``tol`` (rad)."""
+        return float(np.linalg.norm(rotation_error(yaw_down(yaw), phys.arm.tcp_mat))) < tol
+
     @property
     def _secure_force(self) -> float:
         """Summed finger force (N) that marks a secure grasp of this object."""
@@ -120,7 +125,8 @@ class PickPlace:
 
         def approach(ph: Physics) -> bool:
             above = self.grasp_point(ph) + (0.0, 0.0, self.approach_height)
-            return bool(np.linalg.norm(ph.tcp - above) < 0.012 and ph.opening > w + 0.015)
+            near = np.linalg.norm(ph.tcp - above) < 0.012 and ph.opening > w + 0.015
+            return bool(near) and self._aligned(ph, self.grasp_yaw)
 
         def descend(ph: Physics) -> bool:
             return bool(np.linalg.norm(ph.tcp - self.grasp_point(ph)) < 0.008)
@@ -139,10 +145,7 @@ class PickPlace:
         def carry(ph: Physics) -> bool:
             delta = ph.pos(self.obj) - self.place(ph)
             above = np.hypot(delta[0], delta[1]) < 0.012 and delta[2] > 0.01
-            if above and self.place_yaw is not None:  # a turned object must also be aligned
-                turn = rotation_error(yaw_down(self.place_yaw), ph.arm.tcp_mat)
-                above = np.linalg.norm(turn) < 0.1
-            return bool(above)
+            return bool(above) and self._aligned(ph, self._place_yaw)
 
         def lower(ph: Physics) -> bool:
             return self._placed(ph) and ph.grasped(self.obj)

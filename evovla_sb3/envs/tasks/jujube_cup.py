@@ -28,8 +28,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from evovla_sb3.envs.base import SUCCESS_MIN_OPENING, DiscoverseEnv
-from evovla_sb3.envs.expert import OPEN, ExpertState
+from evovla_sb3.envs.arm import FINGER_STROKE
+from evovla_sb3.envs.base import DiscoverseEnv
+from evovla_sb3.envs.expert import ExpertState, opening_command
 from evovla_sb3.envs.ground_truth import Stage
 from evovla_sb3.envs.physics import Physics
 from evovla_sb3.envs.pick_place import PickPlace
@@ -60,6 +61,8 @@ GRASP_HANDLE = (-0.058, 0.0, 0.06)  # m, TCP from the cup origin (bottom centre)
 JUJUBE_GRASP_DZ = 0.004  # m, TCP above the jujube centre (keeps the pads off the table)
 DROP_CLEARANCE = 0.01  # m, jujube bottom above the rim at release
 CLEARANCE = 0.03  # m, gripper clearance of the rise stages (= the success clearance)
+FULL_OPEN = 2 * FINGER_STROKE  # m, pad opening the cup/open state ramps to (0.08)
+WIDE_OPEN = 0.075  # m, opening that completes cup/open: late in its ramp, above success's 0.05
 XY_TOL = 0.02  # m, cup-to-plate success tolerance
 COLOURS = {"jujube": "0.55 0.12 0.08 1", "cup": "0.92 0.92 0.88 1", "plate": "0.55 0.70 0.85 1"}
 
@@ -182,17 +185,19 @@ class JujubeCupEnv(DiscoverseEnv):
             left, right = ph.pads_touching("jujube")
             local = ph.mat("cup").T @ (ph.pos("jujube") - ph.pos("cup"))
             over = np.hypot(local[0], local[1]) < CUP_INNER
-            return bool(over and not (left or right) and ph.opening > w + 0.01)
+            return bool(over and not (left or right) and ph.opening > w + 0.025)
 
-        def risen(ph: Physics) -> bool:  # jujube in the cup, gripper above the rim and clear
-            above = ph.tcp[2] > ph.pos("cup")[2] + CUP_HEIGHT
+        release_z = CUP_HEIGHT + DROP_CLEARANCE + JUJUBE_HALF[2] + JUJUBE_GRASP_DZ  # TCP, cup frame
+
+        def risen(ph: Physics) -> bool:  # jujube in the cup, gripper well above the rim and clear
+            above = ph.tcp[2] > ph.pos("cup")[2] + release_z + 0.8 * jujube.rise_height
             return (
                 jujube_in_cup(ph) and bool(above) and ph.gripper_clear(self.object_names, CLEARANCE)
             )
 
         def opened(ph: Physics) -> bool:  # cup on the plate, fingers off it and wide open
             left, right = ph.pads_touching("cup")
-            return cup._placed(ph) and not (left or right) and ph.opening > SUCCESS_MIN_OPENING
+            return cup._placed(ph) and not (left or right) and ph.opening > WIDE_OPEN
 
         j, c = jujube.stages(), cup.stages()
         return [
@@ -213,7 +218,9 @@ class JujubeCupEnv(DiscoverseEnv):
         open_wide = ExpertState(
             "cup/open",
             lambda ph, mem: (mem["cup/open"], 0.0),
-            lambda ph, steps: OPEN,
+            lambda ph, steps: opening_command(
+                HANDLE_THICK + 0.03 + min(1.0, steps / 5.0) * (FULL_OPEN - HANDLE_THICK - 0.03)
+            ),
             done_when="dwell",
             on_enter=remember,
         )
