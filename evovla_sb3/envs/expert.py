@@ -2,9 +2,10 @@
 
 An expert is a list of :class:`ExpertState`. Each state names a TCP target (position and yaw of
 the top-down gripper), a gripper command, and when it is done. :class:`ScriptedExpert` turns the
-current state into an action with a saturated proportional law (full correction per step, capped
-at the controller's per-step limits), so the expert never touches the simulator except to read
-it: replaying its actions from the same seed reproduces the episode.
+current state into an action with a saturated proportional law (full correction per step, the
+translation vector capped in norm so the TCP moves on straight lines), so the expert never
+touches the simulator except to read it: replaying its actions from the same seed reproduces the
+episode.
 
 Every state lasts at least ``MIN_STATE_STEPS`` = 6 control steps (the QC rule of the paper's stage
 dictionaries), and at most its ``max_steps`` (then the expert moves on; the episode will usually
@@ -23,7 +24,12 @@ from evovla_sb3.envs.arm import GRIPPER_DOWN
 from evovla_sb3.envs.controller import MAX_ROTATION, MAX_TRANSLATION
 from evovla_sb3.envs.physics import Physics
 
-MIN_STATE_STEPS = 6
+MIN_STATE_STEPS = 7
+DECELERATION = 0.5  # fraction of the remaining distance covered per step near a target
+#: slowest time-scaled speed (fraction of the per-step limit): tiny corrections still move briskly
+#: and then pause, rather than crawling through the whole state
+MIN_SCALED_SPEED = 0.3
+RAMP_STEPS = MIN_STATE_STEPS - 1  # gripper ramps (close, squeeze, release) take this many steps
 OPEN, CLOSED = 1.0, -1.0
 
 Target = Callable[[Physics, dict], tuple[np.ndarray, float]]
@@ -90,8 +96,8 @@ class Pacing:
         extra_dwell: inclusive range of extra steps held at each state's target before moving on.
     """
 
-    speed: tuple[float, float] = (0.6, 1.0)
-    extra_dwell: tuple[int, int] = (0, 3)
+    speed: tuple[float, float] = (0.7, 1.0)
+    extra_dwell: tuple[int, int] = (0, 2)
 
     def __post_init__(self):
         lo, hi = self.speed
@@ -142,8 +148,9 @@ class ScriptedExpert:
             # the state ends instead of idling at the target, so the physical event that ends
             # the stage and the state boundary coincide.
             pos, _ = state.target(phys, self.memory)
-            spread = np.linalg.norm(pos - phys.tcp) / (MIN_STATE_STEPS * MAX_TRANSLATION)
-            self._speed = min(self._speed, max(spread / state.speed, 0.05))
+            cruise_steps = MIN_STATE_STEPS - 1  # the last steps decelerate
+            spread = np.linalg.norm(pos - phys.tcp) / (cruise_steps * MAX_TRANSLATION)
+            self._speed = min(self._speed, max(spread / state.speed, MIN_SCALED_SPEED))
 
     @property
     def state_name(self) -> str:
@@ -185,8 +192,12 @@ class ScriptedExpert:
             return action
         self.steps += 1
         action = np.empty(7)
+        # scale the whole vector, not each axis: the TCP moves on straight lines; and slow down
+        # over the last few centimetres (half the remaining distance per step), so each move
+        # ends in a visible pause, as a real arm's does
         speed = state.speed * self._speed
-        action[:3] = np.clip((pos - phys.tcp) / MAX_TRANSLATION, -speed, speed)
+        move = DECELERATION * (pos - phys.tcp) / MAX_TRANSLATION
+        action[:3] = move / max(1.0, float(np.linalg.norm(move)) / speed)
         action[3:6] = np.clip(
             rotation_error(yaw_down(yaw), phys.arm.tcp_mat) / MAX_ROTATION, -1.0, 1.0
         )

@@ -32,6 +32,7 @@ import numpy as np
 from evovla_sb3.envs.arm import FINGER_KP
 from evovla_sb3.envs.expert import (
     CLOSED,
+    RAMP_STEPS,
     ExpertState,
     opening_command,
     rotation_error,
@@ -54,7 +55,7 @@ STATE_NAMES = (
 SQUEEZE_DEPTH = 0.024  # m, how far below the object's width the secure state drives the fingers
 #: fraction of the full squeeze force (FINGER_KP x depth) that counts as a secure grasp: reached
 #: late in the secure state's ramp, so the stage ends about when the expert's state does
-GRIP_FORCE_FRACTION = 0.75
+GRIP_FORCE_FRACTION = 0.85
 
 
 @dataclass(frozen=True)
@@ -86,7 +87,7 @@ class PickPlace:
     place_yaw: float | None = None
     approach_height: float = 0.10
     lift_height: float = 0.07
-    carry_clearance: float = 0.03
+    carry_clearance: float = 0.04
     rise_height: float = 0.06
     rise_speed: float = 0.3
     place_tol: float = 0.01
@@ -209,7 +210,7 @@ class PickPlace:
 
         def ramp(start: float, end: float):
             def grip(ph, steps):
-                frac = min(1.0, steps / 5.0)
+                frac = min(1.0, steps / RAMP_STEPS)
                 return opening_command(start + frac * (end - start))
 
             return grip
@@ -235,7 +236,9 @@ class PickPlace:
                 done_when="dwell",
                 on_enter=remember_hold(gy),
             ),
-            ExpertState(f"{p}/secure", hold, ramp(w - 0.002, w - SQUEEZE_DEPTH), done_when="dwell"),
+            ExpertState(
+                f"{p}/secure", hold, ramp(w - 0.002, w - min(w, SQUEEZE_DEPTH)), done_when="dwell"
+            ),
             ExpertState(
                 f"{p}/lift",
                 lambda ph, mem: (mem[key + "lift"], gy),

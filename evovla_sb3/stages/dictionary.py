@@ -11,8 +11,9 @@ File format (the paper's appendix, plus two optional fields)::
         ...
       },
       "targets": {"stage_0": "cube_b", ...},                       # optional: POE's object
-      "boundaries": {"<demo id>": [end_step_of_stage_0, ...], ...}  # optional: per-demo ends
-    }
+      "boundaries": {"<demo id>": [end_step_of_stage_0, ...], ...}, # optional: per-demo ends
+      "events": {"stage_0": "arrive", ...}                         # optional: offline discovery's
+    }                                                              # event label per stage
 
 ``boundaries[demo][k]`` is the last control step (inclusive, 0-based) of stage ``k`` in that
 demonstration, so stage ``k`` covers ``(boundaries[demo][k-1], boundaries[demo][k]]``. A loader
@@ -65,6 +66,8 @@ class StageDictionary:
         triplets: one :class:`Triplet` per stage, in order.
         targets: optional target object name per stage (``None`` where unknown).
         boundaries: optional per-demonstration stage end steps (see the module docstring).
+        events: optional physical-event label per stage (offline discovery writes them, and
+            uses them to segment new demonstrations into these stages).
         source: file the dictionary was loaded from, if any (used in error messages).
     """
 
@@ -73,6 +76,7 @@ class StageDictionary:
     triplets: list[Triplet]
     targets: list[str | None] | None = None
     boundaries: dict[str, list[int]] = field(default_factory=dict)
+    events: list[str] | None = None
     source: Path | None = None
 
     @property
@@ -97,6 +101,8 @@ class StageDictionary:
             out["targets"] = {f"stage_{k}": t for k, t in enumerate(self.targets) if t}
         if self.boundaries:
             out["boundaries"] = {demo: list(map(int, b)) for demo, b in self.boundaries.items()}
+        if self.events is not None:
+            out["events"] = {f"stage_{k}": e for k, e in enumerate(self.events)}
         return out
 
     def save(self, path: str | Path) -> Path:
@@ -196,13 +202,25 @@ def from_json(data: dict, path: str | Path | None = None) -> StageDictionary:
                     f"end step {b!r} must be an integer after the previous one ({a})",
                 )
         boundaries[str(demo)] = ends
+    events = None
+    if "events" in data:
+        raw_events = data["events"]
+        if not isinstance(raw_events, dict) or set(raw_events) != set(keys):
+            raise StageDictionaryError(
+                path, None, "events", "must map every 'stage_k' to an event label string"
+            )
+        events = [raw_events[key] for key in keys]
+        for key, value in zip(keys, events, strict=True):
+            if not isinstance(value, str):
+                raise StageDictionaryError(path, key, "events", "must be a label string")
     return StageDictionary(
-        task_name,
-        description,
-        parsed,
-        targets,
-        boundaries,
-        Path(path) if path is not None else None,
+        task_name=task_name,
+        task_description=description,
+        triplets=parsed,
+        targets=targets,
+        boundaries=boundaries,
+        events=events,
+        source=Path(path) if path is not None else None,
     )
 
 

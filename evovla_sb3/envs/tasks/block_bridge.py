@@ -61,10 +61,10 @@ NOMINAL_XY = {
 STACKS = {"bar_a": ("cube_a1", "cube_a2", "cube_a3"), "bar_b": ("cube_b1", "cube_b2", "cube_b3")}
 SHIFT = np.array([0.01, 0.005])  # m, uniform xy randomization half-range
 YAW_SHIFT = 0.05  # rad, uniform yaw randomization half-range
-APPROACH = 0.05  # m, pre-grasp height above the grasp point
+APPROACH = 0.07  # m, pre-grasp height above the grasp point
 FINAL_RISE_SPEED = 0.2  # of full speed: the last state still lasts >= 6 steps before success
 LAST_CUBE = STACKS["bar_b"][-1]
-RECENTRE_DROP = 0.015  # m, how far the recentring micro-adjustment lowers the TCP
+RECENTRE_DROP = 0.032  # m, how far the recentring micro-adjustment lowers the TCP
 CUBE_GRASP_DZ = 0.004  # m, TCP above a cube's centre at grasp (keeps the pads off the cube below)
 SURVEY = np.array([0.33, 0.0, 0.12])  # m, TCP above the arch for survey/inspect
 XY_TOL, Z_TOL, ALIGN_DEG = 0.015, 0.006, 10.0  # m, m, deg: success tolerances

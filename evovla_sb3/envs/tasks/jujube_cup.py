@@ -30,7 +30,7 @@ import numpy as np
 
 from evovla_sb3.envs.arm import FINGER_STROKE
 from evovla_sb3.envs.base import DiscoverseEnv
-from evovla_sb3.envs.expert import ExpertState, opening_command
+from evovla_sb3.envs.expert import RAMP_STEPS, ExpertState, opening_command
 from evovla_sb3.envs.ground_truth import Stage
 from evovla_sb3.envs.physics import Physics
 from evovla_sb3.envs.pick_place import PickPlace
@@ -219,7 +219,9 @@ class JujubeCupEnv(DiscoverseEnv):
             "cup/open",
             lambda ph, mem: (mem["cup/open"], 0.0),
             lambda ph, steps: opening_command(
-                HANDLE_THICK + 0.03 + min(1.0, steps / 5.0) * (FULL_OPEN - HANDLE_THICK - 0.03)
+                HANDLE_THICK
+                + 0.03
+                + min(1.0, steps / RAMP_STEPS) * (FULL_OPEN - HANDLE_THICK - 0.03)
             ),
             done_when="dwell",
             on_enter=remember,

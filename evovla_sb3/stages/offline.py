@@ -1,0 +1,186 @@
+"""Offline stage discovery: physical events -> one aligned stage list -> geometric/contact triplets.
+
+Deterministic and network-free (the default backend). For each demonstration it finds the
+physical events of :mod:`evovla_sb3.stages.events`; the most common event sequence across
+demonstrations becomes the stage list (minimal-sufficient: one stage per event that recurs in the
+same place), every demonstration is aligned to it by global sequence alignment (extra events
+merge into the next stage, a missing one is interpolated), and each stage gets a triplet whose
+hard negative differs from the positive in exactly one clause and whose negative shares none.
+Wording is spatial and contact-based, never colour or texture: objects are named by the task's
+object names.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Sequence
+
+import numpy as np
+
+from evovla_sb3.data.demos import Demo
+from evovla_sb3.stages.dictionary import StageDictionary, Triplet
+from evovla_sb3.stages.events import Event, detect_events
+
+MATCH, MISMATCH, GAP = 2.0, -1.0, -1.0  # alignment scores
+
+
+def _name(obj: str | None) -> str:
+    return "the target object" if obj is None else f"the {obj.replace('_', ' ')}"
+
+
+def describe(event: Event, previous: Event | None, following: Event | None) -> Triplet:
+    """Triplet for the stage that ``event`` ends, from its kind and context."""
+    o = _name(event.obj)
+    where = _name(event.support) if event.support else "its goal position"
+    kind = event.kind
+    if kind == "arrive" and event.holding:
+        held = f"{o} held between the pads"
+        if event.motion == "up":
+            return Triplet(
+                f"{held}; {o} lifted more than 5 cm above its start",
+                f"fingers open; {o} resting where it started",
+                f"{held}; {o} lifted less than 2 cm",
+            )
+        if event.motion == "across":
+            return Triplet(
+                f"{held}; {o} directly above {where}",
+                f"fingers open; {o} not in the gripper",
+                f"{held}; {o} beside {where}, not above it",
+            )
+        return Triplet(
+            f"{held}; {o} resting on {where}",
+            f"fingers open; {o} high above any support",
+            f"{held}; {o} resting beside {where}",
+        )
+    if kind == "arrive" and following is not None and following.kind == "closed":
+        return Triplet(
+            f"fingers open; pads level with {o} on either side; no contact yet",
+            f"gripper far from {o}; nothing between the pads",
+            f"fingers open; pads above {o}, not level with it; no contact yet",
+        )
+    if kind in ("arrive", "end") and previous is not None and previous.kind == "opened":
+        return Triplet(
+            f"fingers open; gripper more than 3 cm above {o}; no contact with {o}",
+            f"fingers closed on {o}; gripper touching it",
+            f"fingers open; gripper within 1 cm of {o}; no contact with {o}",
+        )
+    if kind in ("arrive", "end") and event.short:
+        return Triplet(
+            f"fingers open; gripper centred over {o} within 2 mm; a few cm above it",
+            f"fingers closed; gripper far from {o}",
+            f"fingers open; gripper off-centre over {o} by 5 mm; a few cm above it",
+        )
+    if kind in ("arrive", "end"):
+        return Triplet(
+            f"fingers open; gripper 3 to 10 cm above {o}; no contact",
+            "gripper far from every object; fingers closed",
+            f"fingers open; gripper beside {o}, not above it; no contact",
+        )
+    if kind == "closed":
+        return Triplet(
+            f"fingers closed around {o}; both pads touching it",
+            "fingers wide open; nothing between the pads",
+            f"fingers closed beside {o}; pads not touching it",
+        )
+    if kind == "squeezed":
+        return Triplet(
+            f"pads squeezing {o}; firm grip; {o} still on its support",
+            f"fingers open; no contact with {o}",
+            f"pads touching {o}; no grip force; {o} still on its support",
+        )
+    # opened
+    rest = f"{o} resting on {_name(previous.support) if previous and previous.support else where}"
+    return Triplet(
+        f"fingers open; no pad touching {o}; {rest}",
+        f"fingers closed on {o}; {o} held in the air",
+        f"fingers partly open; a pad still touching {o}; {rest}",
+    )
+
+
+def align(labels: Sequence[str], reference: Sequence[str]) -> list[int | None]:
+    """For each reference position, the index of the aligned label (None for a gap).
+
+    Global alignment (Needleman-Wunsch) with match +2, mismatch -1, gap -1.
+    """
+    n, k = len(labels), len(reference)
+    score = np.zeros((n + 1, k + 1))
+    score[:, 0] = GAP * np.arange(n + 1)
+    score[0, :] = GAP * np.arange(k + 1)
+    for i in range(1, n + 1):
+        for j in range(1, k + 1):
+            diag = score[i - 1, j - 1] + (MATCH if labels[i - 1] == reference[j - 1] else MISMATCH)
+            score[i, j] = max(diag, score[i - 1, j] + GAP, score[i, j - 1] + GAP)
+    out: list[int | None] = [None] * k
+    i, j = n, k
+    while i > 0 and j > 0:
+        same = MATCH if labels[i - 1] == reference[j - 1] else MISMATCH
+        if score[i, j] == score[i - 1, j - 1] + same:
+            out[j - 1] = i - 1
+            i, j = i - 1, j - 1
+        elif score[i, j] == score[i - 1, j] + GAP:
+            i -= 1
+        else:
+            j -= 1
+    return out
+
+
+def aligned_ends(events: list[Event], reference: Sequence[str]) -> list[int] | None:
+    """Stage end steps of one demonstration aligned to ``reference``; None if they cannot be
+    made strictly increasing (too many missing events)."""
+    match = align([e.label for e in events], reference)
+    ends: list[float | None] = [events[m].step if m is not None else None for m in match]
+    ends[-1] = events[-1].step  # the last stage ends with the demonstration
+    known = [(k, e) for k, e in enumerate(ends) if e is not None]
+    filled = np.interp(np.arange(len(ends)), [k for k, _ in known], [e for _, e in known])
+    out = [int(round(v)) for v in filled]
+    if any(b <= a for a, b in zip([-1, *out[:-1]], out, strict=True)):
+        return None
+    return out
+
+
+def segment(
+    demo: Demo, reference: Sequence[str], object_names: tuple[str, ...]
+) -> list[int] | None:
+    """Segment a demonstration into the stages of a discovered event sequence."""
+    return aligned_ends(detect_events(demo, object_names), reference)
+
+
+def discover_offline(
+    demos: Sequence[Demo],
+    task_name: str,
+    task_description: str,
+    object_names: tuple[str, ...],
+) -> StageDictionary:
+    """Discover a stage dictionary from demonstrations (no ground truth, no network).
+
+    Args:
+        demos: training-view demonstrations (:func:`evovla_sb3.data.demos.load_demos`).
+        task_name: written into the dictionary.
+        task_description: the instruction the demonstrations follow.
+        object_names: names of the objects in the order of ``observations["state"]``.
+    """
+    if not demos:
+        raise ValueError("discover_offline needs at least one demonstration")
+    events = [detect_events(d, object_names) for d in demos]
+    labels = [tuple(e.label for e in ev) for ev in events]
+    reference, _ = Counter(labels).most_common(1)[0]
+    exemplar = events[labels.index(reference)]
+    triplets = [
+        describe(
+            ev, exemplar[k - 1] if k else None, exemplar[k + 1] if k + 1 < len(exemplar) else None
+        )
+        for k, ev in enumerate(exemplar)
+    ]
+    boundaries = {}
+    for demo, ev in zip(demos, events, strict=True):
+        ends = aligned_ends(ev, reference)
+        if ends is not None:
+            boundaries[f"episode_{demo.index:04d}"] = ends
+    return StageDictionary(
+        task_name=task_name,
+        task_description=task_description,
+        triplets=triplets,
+        targets=[ev.obj for ev in exemplar],
+        boundaries=boundaries,
+        events=list(reference),
+    )
