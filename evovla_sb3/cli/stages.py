@@ -3,24 +3,38 @@
 from __future__ import annotations
 
 import json
+from enum import Enum
 from pathlib import Path
 from typing import Annotated
 
 import typer
 from rich.console import Console
+from rich.table import Table
 
+from evovla_sb3.envs import TASKS
+from evovla_sb3.errors import EvoVLAError
 from evovla_sb3.stages.dictionary import StageDictionaryError, load_dictionary
+from evovla_sb3.stages.pipeline import (
+    BACKENDS,
+    DISCOVERY_DEMOS,
+    discover_folder,
+    recall_folder,
+    regenerate_shipped,
+)
 from evovla_sb3.stages.qc import MIN_STAGE_LENGTH, check_dictionary
 
 app = typer.Typer(
-    help="Stage dictionaries: check them against the paper's QC filters.",
+    help="Stage dictionaries: discover, check (QC), measure recall, regenerate the shipped ones.",
     no_args_is_help=True,
 )
+
+TaskName = Enum("TaskName", {name: name for name in TASKS}, type=str)
+Backend = Enum("Backend", {name: name for name in BACKENDS}, type=str)
 
 
 @app.callback()
 def _group() -> None:
-    """Stage dictionaries: check them against the paper's QC filters."""
+    """Stage dictionaries: discover, check (QC), measure recall, regenerate the shipped ones."""
 
 
 @app.command("check")
@@ -74,3 +88,125 @@ def check_command(
         typer.echo(json.dumps(out))
     if problems:
         raise typer.Exit(1)
+
+
+def _fail(console: Console, err: Exception, code: int = 2):
+    console.print(str(err), markup=False)
+    raise typer.Exit(code) from err
+
+
+@app.command("discover")
+def discover_command(
+    task: Annotated[TaskName, typer.Option(help="Discoverse-L task of the demonstrations.")],
+    demos: Annotated[Path, typer.Option(help="Demonstration folder (evovla demos collect).")],
+    out: Annotated[Path, typer.Option(help="Stage dictionary JSON to write.", dir_okay=False)],
+    backend: Annotated[
+        Backend, typer.Option(help="offline: physical events, no network; gemini: the paper's.")
+    ] = Backend.offline,
+    num_videos: Annotated[
+        int, typer.Option(min=1, help="Videos sent to Gemini (gemini backend).")
+    ] = DISCOVERY_DEMOS,
+    json_out: Annotated[
+        bool, typer.Option("--json", help="Print one JSON line on stdout.")
+    ] = False,
+) -> None:
+    """Discover the stage dictionary of TASK from the demonstrations in DEMOS and QC it.
+
+    Exit 0 when the written dictionary is QC-clean, 1 when it has QC problems (listed on stderr),
+    2 on bad input (missing folder, wrong task, no API key for gemini).
+    """
+    console = Console(stderr=True, highlight=False, soft_wrap=True)
+    try:
+        dictionary = discover_folder(task.value, demos, backend.value, num_videos)
+    except (EvoVLAError, ValueError) as err:
+        _fail(console, err)
+    dictionary.save(out)
+    problems = check_dictionary(dictionary)
+    for problem in problems:
+        console.print(f"{out}: {problem}", markup=False)
+    console.print(
+        f"{out}: {dictionary.num_stages} stages from {len(dictionary.boundaries) or 'the'} "
+        f"demonstrations ({backend.value}); QC {'clean' if not problems else 'FAILED'}"
+    )
+    if json_out:
+        typer.echo(
+            json.dumps(
+                {
+                    "out": str(out),
+                    "task": task.value,
+                    "backend": backend.value,
+                    "num_stages": dictionary.num_stages,
+                    "qc_clean": not problems,
+                    "problems": [p.to_json() for p in problems],
+                }
+            )
+        )
+    if problems:
+        raise typer.Exit(1)
+
+
+@app.command("recall")
+def recall_command(
+    task: Annotated[TaskName, typer.Option(help="Discoverse-L task of the demonstrations.")],
+    dictionary: Annotated[Path, typer.Option(help="Stage dictionary JSON.", dir_okay=False)],
+    demos: Annotated[Path, typer.Option(help="Demonstration folder with eval_only/ truth.")],
+    json_out: Annotated[
+        bool, typer.Option("--json", help="Print one JSON line on stdout.")
+    ] = False,
+) -> None:
+    """Recall and precision of DICTIONARY's stages against the ground truth of DEMOS.
+
+    One-to-one matching (Hungarian) of stage segments at temporal IoU >= 0.5, pooled over
+    demonstrations; also prints the discovered-to-ground-truth stage map.
+    """
+    console = Console(stderr=True, highlight=False, soft_wrap=True)
+    try:
+        result = recall_folder(task.value, dictionary, demos)
+    except (EvoVLAError, ValueError) as err:
+        _fail(console, err)
+    table = Table(title=f"stage recall: {task.value}")
+    for column in ("demos", "GT stages", "discovered", "recall", "precision", "matched"):
+        table.add_column(column, justify="right")
+    table.add_row(
+        str(result.demos),
+        str(result.num_gt_stages),
+        str(result.num_discovered_stages),
+        f"{result.recall:.3f}",
+        f"{result.precision:.3f}",
+        f"{result.matched}/{result.gt_segments}",
+    )
+    console.print(table)
+    if result.unmatched_gt:
+        console.print(
+            "unmatched ground-truth stages (count): "
+            + ", ".join(f"{k} ({v})" for k, v in list(result.unmatched_gt.items())[:10]),
+            markup=False,
+        )
+    if json_out:
+        typer.echo(
+            json.dumps(
+                {
+                    "task": task.value,
+                    "dictionary": str(dictionary),
+                    "demos_dir": str(demos),
+                    **result.to_json(),
+                }
+            )
+        )
+
+
+@app.command("ship")
+def ship_command(
+    work: Annotated[Path, typer.Option(help="Folder for the discovery demonstrations.")],
+    episodes: Annotated[int, typer.Option(min=1, help="Demonstrations per task.")] = (
+        DISCOVERY_DEMOS
+    ),
+) -> None:
+    """Regenerate the package's shipped dictionaries: collect, discover offline, QC, write."""
+    console = Console(stderr=True, highlight=False, soft_wrap=True)
+    try:
+        written = regenerate_shipped(work, episodes=episodes, console=console)
+    except (EvoVLAError, ValueError) as err:
+        _fail(console, err, code=1)
+    for task, path in written.items():
+        console.print(f"{task}: {path}")

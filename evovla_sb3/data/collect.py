@@ -16,6 +16,7 @@ import contextlib
 import json
 import os
 import shutil
+import warnings
 from pathlib import Path
 
 import imageio.v2 as imageio
@@ -139,7 +140,9 @@ def _build(root: Path, manifest: Manifest, stage_names: list[str], description: 
     shutil.rmtree(build, ignore_errors=True)
     env = make_env(manifest.task, obs_mode="both", image_size=manifest.image_size)
     try:
-        with _minari_root(build):
+        # Minari warns about unset author e-mail, permalink and eval env: not ours to invent
+        with _minari_root(build), warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)
             minari.create_dataset_from_buffers(
                 manifest.dataset_id,
                 buffers,

@@ -1,6 +1,8 @@
 """Discoverse-L tasks in MuJoCo, registered with gymnasium on import of :mod:`evovla_sb3`.
 
->>> import gymnasium as gym
+>>> import importlib
+
+import gymnasium as gym
 >>> env = gym.make("evovla_sb3:EvoVLA/Stack-v0", obs_mode="state")
 >>> obs, info = env.reset(seed=0)
 >>> sorted(obs)
@@ -8,6 +10,8 @@
 """
 
 from __future__ import annotations
+
+import importlib
 
 import gymnasium as gym
 
@@ -40,6 +44,13 @@ def env_id(task: str) -> str:
         raise UnknownTaskError(
             f"unknown task {task!r}; valid tasks are: {', '.join(TASKS)}."
         ) from None
+
+
+def task_class(task: str) -> type:
+    """The env class of a CLI task name (its instruction, object names, stages), unbuilt."""
+    env_id(task)  # validates the name
+    module, name = TASKS[task][1].split(":")
+    return getattr(importlib.import_module(module), name)
 
 
 def make_env(task: str, **kwargs) -> gym.Env:

@@ -25,7 +25,11 @@ MATCH, MISMATCH, GAP = 2.0, -1.0, -1.0  # alignment scores
 
 
 def _name(obj: str | None) -> str:
-    return "the target object" if obj is None else f"the {obj.replace('_', ' ')}"
+    """``cube_b`` -> ``the cube B``: object names as words, short tags as capitals."""
+    if obj is None:
+        return "the target object"
+    words = [w.upper() if len(w) <= 2 else w for w in obj.split("_")]
+    return "the " + " ".join(words)
 
 
 def describe(event: Event, previous: Event | None, following: Event | None) -> Triplet:
@@ -78,22 +82,22 @@ def describe(event: Event, previous: Event | None, following: Event | None) -> T
         )
     if kind == "closed":
         return Triplet(
-            f"fingers closed around {o}; both pads touching it",
+            f"fingers closed on {o}; both pads touching it",
             "fingers wide open; nothing between the pads",
-            f"fingers closed beside {o}; pads not touching it",
+            f"fingers closed on {o}; only one pad touching it",
         )
     if kind == "squeezed":
         return Triplet(
-            f"pads squeezing {o}; firm grip; {o} still on its support",
+            f"pads squeezing {o} with firm force; {o} still on its support",
             f"fingers open; no contact with {o}",
-            f"pads touching {o}; no grip force; {o} still on its support",
+            f"pads touching {o} without force; {o} still on its support",
         )
     # opened
     rest = f"{o} resting on {_name(previous.support) if previous and previous.support else where}"
     return Triplet(
         f"fingers open; no pad touching {o}; {rest}",
         f"fingers closed on {o}; {o} held in the air",
-        f"fingers partly open; a pad still touching {o}; {rest}",
+        f"fingers open; a pad still touching {o}; {rest}",
     )
 
 

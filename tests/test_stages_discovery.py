@@ -1,0 +1,203 @@
+"""Offline discovery, recall/precision, the shipped dictionaries, and ground-truth isolation."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from evovla_sb3.cli import app
+from evovla_sb3.data.collect import collect_demos
+from evovla_sb3.data.demos import EVAL_ONLY
+from evovla_sb3.envs import TASKS
+from evovla_sb3.stages.offline import align
+from evovla_sb3.stages.pipeline import discover_folder, load_shipped_dictionary, recall_folder
+from evovla_sb3.stages.qc import check_dictionary, clauses
+from evovla_sb3.stages.recall import (
+    match_segments,
+    segments_from_ends,
+    stage_recall,
+    temporal_iou,
+)
+
+runner = CliRunner()
+SHIPPED_STAGES = {"stack": 18, "jujube_cup": 19, "block_bridge": 79}
+
+
+@pytest.fixture(scope="module")
+def stack_demos(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demos") / "stack"
+    collect_demos("stack", 2, out, seed=3, image_size=32)
+    return out
+
+
+# -- recall metric, by hand ----------------------------------------------------------------------
+def test_segments_and_iou_by_hand():
+    assert segments_from_ends([4, 9, 12]) == [(0, 4), (5, 9), (10, 12)]
+    assert temporal_iou((0, 5), (3, 8)) == pytest.approx(3 / 9)
+    assert temporal_iou((0, 4), (5, 9)) == 0.0
+    assert temporal_iou((2, 7), (2, 7)) == 1.0
+
+
+def test_matching_is_one_to_one_at_iou_half():
+    gt = [(0, 9), (10, 19)]
+    # one long discovered segment overlaps both: it may be matched to one of them at most
+    assert len(match_segments(gt, [(0, 19)])) == 1
+    # IoU exactly 0.5 counts, just below does not
+    assert match_segments([(0, 9)], [(0, 4)]) == [(0, 0, 0.5)]
+    assert match_segments([(0, 9)], [(0, 3)]) == []
+
+
+def test_stage_recall_pools_over_demos_and_skips_uncompleted_stages():
+    names = ["a", "b", "c"]
+    gt = [[4, 9, 14], [4, 9, None]]  # demo 2 never completed stage c
+    disc = [[4, 9, 14], None]  # demo 2 could not be segmented
+    result = stage_recall(gt, disc, names, num_discovered_stages=3)
+    assert result.gt_segments == 5 and result.matched == 3 and result.discovered_segments == 3
+    assert result.recall == pytest.approx(3 / 5) and result.precision == 1.0
+    assert result.stage_map == {0: 0, 1: 1, 2: 2}
+    assert result.unmatched_gt == {"a": 1, "b": 1}
+
+
+def test_alignment_merges_extra_and_bridges_missing_events():
+    reference = ["arrive", "closed", "squeezed", "arrive-held"]
+    assert align(["arrive", "closed", "squeezed", "arrive-held"], reference) == [0, 1, 2, 3]
+    assert align(["arrive", "arrive", "closed", "squeezed", "arrive-held"], reference)[1:] == [
+        2,
+        3,
+        4,
+    ]
+    assert align(["arrive", "squeezed", "arrive-held"], reference) == [0, None, 1, 2]
+
+
+# -- offline discovery on real demonstrations ----------------------------------------------------
+def test_offline_discovery_finds_the_stages(stack_demos):
+    dictionary = discover_folder("stack", stack_demos)
+    assert dictionary.num_stages == 18
+    assert check_dictionary(dictionary) == []
+    assert set(dictionary.targets) <= {"cube_a", "cube_b", "cube_c"}
+    assert len(dictionary.boundaries) == 2 and len(dictionary.events) == 18
+    for t in dictionary.triplets:
+        pos, hard, neg = (
+            set(clauses(t.positive)),
+            set(clauses(t.hard_negative)),
+            set(clauses(t.negative)),
+        )
+        assert len(pos - hard) == 1 and len(hard - pos) == 1  # one predicate differs
+        assert not pos & neg
+    result = recall_folder("stack", dictionary, stack_demos)
+    assert result.recall >= 0.9 and result.precision >= 0.9
+
+
+def test_discovery_ignores_ground_truth(stack_demos, tmp_path):
+    """Metamorphic: deleting or randomizing eval_only/ leaves discovery's output unchanged."""
+    reference = json.dumps(discover_folder("stack", stack_demos).to_json(), sort_keys=True)
+    copy = tmp_path / "copy"
+    shutil.copytree(stack_demos, copy)
+    rng = np.random.default_rng(0)
+    for path in (copy / EVAL_ONLY).glob("episode_*.npz"):
+        with np.load(path) as data:
+            fake = {k: rng.integers(-1, 18, data[k].shape) for k in data.files}
+        np.savez(path, **fake)
+    assert json.dumps(discover_folder("stack", copy).to_json(), sort_keys=True) == reference
+    shutil.rmtree(copy / EVAL_ONLY)
+    assert json.dumps(discover_folder("stack", copy).to_json(), sort_keys=True) == reference
+
+
+def test_discover_and_recall_cli(stack_demos, tmp_path):
+    out = tmp_path / "stack.json"
+    result = runner.invoke(
+        app,
+        [
+            "stages",
+            "discover",
+            "--task",
+            "stack",
+            "--demos",
+            str(stack_demos),
+            "--out",
+            str(out),
+            "--json",
+        ],
+    )
+    assert result.exit_code == 0, result.output
+    assert json.loads(result.stdout.splitlines()[-1])["num_stages"] == 18
+    recall = runner.invoke(
+        app,
+        [
+            "stages",
+            "recall",
+            "--task",
+            "stack",
+            "--dictionary",
+            str(out),
+            "--demos",
+            str(stack_demos),
+            "--json",
+        ],
+    )
+    assert recall.exit_code == 0, recall.output
+    line = json.loads(recall.stdout.splitlines()[-1])
+    assert 0.9 <= line["recall"] <= 1.0 and line["num_gt_stages"] == 18
+    assert len(line["stage_map"]) >= 16
+
+
+def test_discover_cli_bad_input(stack_demos, tmp_path):
+    wrong_task = runner.invoke(
+        app,
+        [
+            "stages",
+            "discover",
+            "--task",
+            "jujube_cup",
+            "--demos",
+            str(stack_demos),
+            "--out",
+            str(tmp_path / "x.json"),
+        ],
+    )
+    assert wrong_task.exit_code == 2 and "holds demonstrations of 'stack'" in wrong_task.output
+    missing = runner.invoke(
+        app,
+        [
+            "stages",
+            "discover",
+            "--task",
+            "stack",
+            "--demos",
+            str(tmp_path / "none"),
+            "--out",
+            str(tmp_path / "x.json"),
+        ],
+    )
+    assert missing.exit_code == 2 and "does not exist" in missing.output
+    no_key = runner.invoke(
+        app,
+        [
+            "stages",
+            "discover",
+            "--task",
+            "stack",
+            "--demos",
+            str(stack_demos),
+            "--out",
+            str(tmp_path / "x.json"),
+            "--backend",
+            "gemini",
+        ],
+        env={"GEMINI_API_KEY": "", "GOOGLE_API_KEY": ""},
+    )
+    assert no_key.exit_code == 2 and "GEMINI_API_KEY" in no_key.output
+
+
+# -- the shipped dictionaries --------------------------------------------------------------------
+@pytest.mark.parametrize("task", list(TASKS))
+def test_shipped_dictionaries_load_and_pass_qc(task):
+    dictionary = load_shipped_dictionary(task)
+    assert dictionary.task_name == task
+    assert dictionary.num_stages == SHIPPED_STAGES[task]
+    assert check_dictionary(dictionary) == []
+    assert dictionary.events is not None and len(dictionary.boundaries) == 10
