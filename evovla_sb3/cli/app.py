@@ -5,7 +5,7 @@ from __future__ import annotations
 import typer
 
 from evovla_sb3 import __version__
-from evovla_sb3.cli import evaluate, stages
+from evovla_sb3.cli import demos, evaluate, stages
 
 app = typer.Typer(
     name="evovla",
@@ -16,6 +16,7 @@ app = typer.Typer(
 )
 app.command("eval")(evaluate.eval_command)
 app.add_typer(stages.app, name="stages")
+app.add_typer(demos.app, name="demos")
 
 
 def _version(value: bool) -> None:

@@ -39,6 +39,7 @@ from evovla_sb3.envs.expert import Pacing, ScriptedExpert
 EPISODES_DIR, STAGING_DIR, BUILD_DIR = ".episodes", ".staging", ".build"
 PACING_STREAM = 7919  # second seed word of the pacing generator, apart from the env's stream
 CAMERA_KEYS = {"third_person": "image", "wrist": "wrist_image"}
+BUILD_CHUNK = 5  # episodes held in memory at once while the Minari dataset is built
 
 
 def _rollout(env, expert: ScriptedExpert, seed: int, pacing: str) -> dict[str, np.ndarray]:
@@ -121,36 +122,40 @@ def _build(root: Path, manifest: Manifest, stage_names: list[str], description: 
     import minari
     from minari.data_collector import EpisodeBuffer
 
-    buffers = []
-    for i in range(manifest.episodes):
+    def buffer(i: int) -> EpisodeBuffer:
         with np.load(root / EPISODES_DIR / f"episode_{i:04d}" / "episode.npz") as ep:
-            buffers.append(
-                EpisodeBuffer(
-                    id=i,
-                    seed=int(ep["seed"]),
-                    observations={k[4:]: ep[k] for k in ep.files if k.startswith("obs/")},
-                    actions=ep["actions"],
-                    rewards=ep["rewards"],
-                    terminations=ep["terminations"],
-                    truncations=ep["truncations"],
-                    infos={"is_success": ep["is_success"], "unstable": ep["unstable"]},
-                )
+            return EpisodeBuffer(
+                id=i,
+                seed=int(ep["seed"]),
+                observations={k[4:]: ep[k] for k in ep.files if k.startswith("obs/")},
+                actions=ep["actions"],
+                rewards=ep["rewards"],
+                terminations=ep["terminations"],
+                truncations=ep["truncations"],
+                infos={"is_success": ep["is_success"], "unstable": ep["unstable"]},
             )
+
     build = root / BUILD_DIR
     shutil.rmtree(build, ignore_errors=True)
     env = make_env(manifest.task, obs_mode="both", image_size=manifest.image_size)
+    chunks = [
+        range(i, min(i + BUILD_CHUNK, manifest.episodes))
+        for i in range(0, manifest.episodes, BUILD_CHUNK)
+    ]
     try:
         # Minari warns about unset author e-mail, permalink and eval env: not ours to invent
         with _minari_root(build), warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)
-            minari.create_dataset_from_buffers(
+            dataset = minari.create_dataset_from_buffers(
                 manifest.dataset_id,
-                buffers,
+                [buffer(i) for i in chunks[0]],
                 env=env,
                 algorithm_name="scripted-expert",
                 description=description,
                 data_format="hdf5",
             )
+            for chunk in chunks[1:]:  # a chunk at a time: memory stays flat in the episode count
+                dataset.storage.update_episodes([buffer(i) for i in chunk])
     finally:
         env.close()
     final = root / manifest.dataset_id

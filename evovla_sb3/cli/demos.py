@@ -1,0 +1,174 @@
+"""``evovla demos``: collect scripted-expert demonstrations, compute their normalization stats."""
+
+from __future__ import annotations
+
+import json
+import time
+import warnings
+from enum import Enum
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from evovla_sb3.data.demos import PACINGS, DemosError
+from evovla_sb3.envs import TASKS
+from evovla_sb3.errors import UnknownTaskError
+
+TaskName = Enum("TaskName", {name: name for name in TASKS}, type=str)
+PacingName = Enum("PacingName", {name: name for name in PACINGS}, type=str)
+
+app = typer.Typer(
+    help="Demonstrations: collect them with the scripted expert, compute normalization stats.",
+    no_args_is_help=True,
+)
+
+
+@app.callback()
+def _group() -> None:
+    """Demonstrations: collect them with the scripted expert, compute normalization stats."""
+
+
+def _size_mb(root: Path) -> float:
+    """Bytes under ``root`` (files only, links not followed), in MB (10^6 bytes)."""
+    total = sum(p.stat().st_size for p in root.rglob("*") if p.is_file() and not p.is_symlink())
+    return total / 1e6
+
+
+def _fail(console: Console, err: Exception) -> typer.Exit:
+    console.print(f"error: {err}", markup=False, highlight=False, soft_wrap=True)
+    return typer.Exit(2)
+
+
+@app.command("collect")
+def collect_command(
+    task: Annotated[TaskName, typer.Option(help="Discoverse-L task.")],
+    out: Annotated[
+        Path,
+        typer.Option(
+            help="Demonstration folder (created; rerun the same command to resume it).",
+            file_okay=False,
+        ),
+    ],
+    episodes: Annotated[int, typer.Option(min=1, help="Number of episodes.")] = 50,
+    seed: Annotated[int, typer.Option(min=0, help="Episode i uses seed SEED + i.")] = 0,
+    pacing: Annotated[
+        PacingName,
+        typer.Option(help="fixed: the regular expert; random: per-segment speed and dwell."),
+    ] = PacingName.fixed,
+    image_size: Annotated[
+        int, typer.Option(min=16, max=1024, help="Side of both camera images (px).")
+    ] = 128,
+    json_out: Annotated[
+        bool, typer.Option("--json", help="Print one JSON line with the results last on stdout.")
+    ] = False,
+) -> None:
+    """Collect EPISODES scripted-expert demonstrations of TASK into the Minari dataset root OUT.
+
+    Crash-safe: each finished episode is committed atomically; after an interruption, rerun.
+
+    The rerun continues where it stopped and gives the same episodes as an uninterrupted run.
+
+    Exit 0 when done (or already complete), 2 when OUT holds a different collection.
+    """
+    from evovla_sb3.data.collect import collect_demos  # heavy imports only when collecting
+
+    console = Console(stderr=True)
+    start = time.perf_counter()
+    try:
+        with warnings.catch_warnings():
+            # Minari asks for an author, e-mail and code permalink: noise for a local dataset
+            warnings.filterwarnings("ignore", category=UserWarning, module=r"minari(\.|$)")
+            manifest = collect_demos(
+                task.value,
+                episodes,
+                out,
+                seed=seed,
+                pacing=pacing.value,
+                image_size=image_size,
+                console=console,
+            )
+    except (DemosError, UnknownTaskError) as err:
+        raise _fail(console, err) from err
+    seconds = time.perf_counter() - start
+    size_mb = _size_mb(out)
+    total_steps = _total_steps(out)
+    table = Table(title=f"evovla demos collect: {manifest.task} ({manifest.pacing})")
+    for column in ("episodes", "steps", "wall time (s)", "size (MB)", "dataset id"):
+        table.add_column(column, justify="right")
+    table.add_row(
+        str(manifest.episodes),
+        str(total_steps),
+        f"{seconds:.1f}",
+        f"{size_mb:.1f}",
+        manifest.dataset_id,
+    )
+    console.print(table)
+    if json_out:
+        result = {
+            "out": str(out),
+            "task": manifest.task,
+            "episodes": manifest.episodes,
+            "total_steps": total_steps,
+            "seconds": round(seconds, 3),
+            "size_mb": round(size_mb, 3),
+            "dataset_id": manifest.dataset_id,
+            "pacing": manifest.pacing,
+        }
+        typer.echo(json.dumps(result))
+
+
+def _total_steps(root: Path) -> int:
+    """Steps of all episodes, from the dataset's metadata (no episode is loaded)."""
+    import minari
+
+    from evovla_sb3.data.demos import dataset_path, read_manifest
+
+    dataset = minari.MinariDataset(dataset_path(root, read_manifest(root)) / "data")
+    return int(dataset.total_steps)
+
+
+def _stats_table(stats: dict) -> Table:
+    table = Table(title=f"evovla demos stats: {stats['task']} ({stats['count']} demos)")
+    for column in ("key", "dim", "q01", "q99", "mean", "std"):
+        table.add_column(column, justify="right")
+    for key in ("actions", "proprio"):
+        s = stats[key]
+        for i in range(len(s["mean"])):
+            table.add_row(
+                key if i == 0 else "",
+                str(i),
+                *(f"{s[name][i]:+.4f}" for name in ("q01", "q99", "mean", "std")),
+            )
+        table.add_section()
+    return table
+
+
+@app.command("stats")
+def stats_command(
+    demos: Annotated[
+        Path, typer.Option(help="Demonstration folder (from `evovla demos collect`).")
+    ],
+    json_out: Annotated[
+        bool, typer.Option("--json", help="Print the stats as one JSON line last on stdout.")
+    ] = False,
+) -> None:
+    """Compute task-aligned normalization stats (q01, q99, mean, std) of actions and proprio.
+
+    Writes DEMOS/stats.json and prints a per-dimension table to stderr.
+
+    Exit 2 when DEMOS is not a complete demonstration folder.
+    """
+    from evovla_sb3.data.stats import STATS_FILE, StatsError, compute_folder_stats
+
+    console = Console(stderr=True)
+    try:
+        stats = compute_folder_stats(demos)
+    except (DemosError, UnknownTaskError, StatsError) as err:
+        raise _fail(console, err) from err
+    console.print(_stats_table(stats))
+    console.print(f"wrote {demos / STATS_FILE}", markup=False, highlight=False)
+    if json_out:
+        typer.echo(json.dumps(stats))
