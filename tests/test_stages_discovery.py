@@ -145,49 +145,23 @@ def test_discover_and_recall_cli(stack_demos, tmp_path):
     assert len(line["stage_map"]) >= 16
 
 
+def _discover(task: str, demos, out, *extra: str, **kwargs):
+    args = ["stages", "discover", "--task", task, "--demos", str(demos), "--out", str(out)]
+    return runner.invoke(app, [*args, *extra], **kwargs)
+
+
 def test_discover_cli_bad_input(stack_demos, tmp_path):
-    wrong_task = runner.invoke(
-        app,
-        [
-            "stages",
-            "discover",
-            "--task",
-            "jujube_cup",
-            "--demos",
-            str(stack_demos),
-            "--out",
-            str(tmp_path / "x.json"),
-        ],
-    )
+    out = tmp_path / "x.json"
+    wrong_task = _discover("jujube_cup", stack_demos, out)
     assert wrong_task.exit_code == 2 and "holds demonstrations of 'stack'" in wrong_task.output
-    missing = runner.invoke(
-        app,
-        [
-            "stages",
-            "discover",
-            "--task",
-            "stack",
-            "--demos",
-            str(tmp_path / "none"),
-            "--out",
-            str(tmp_path / "x.json"),
-        ],
-    )
+    missing = _discover("stack", tmp_path / "none", out)
     assert missing.exit_code == 2 and "does not exist" in missing.output
-    no_key = runner.invoke(
-        app,
-        [
-            "stages",
-            "discover",
-            "--task",
-            "stack",
-            "--demos",
-            str(stack_demos),
-            "--out",
-            str(tmp_path / "x.json"),
-            "--backend",
-            "gemini",
-        ],
+    no_key = _discover(
+        "stack",
+        stack_demos,
+        out,
+        "--backend",
+        "gemini",
         env={"GEMINI_API_KEY": "", "GOOGLE_API_KEY": ""},
     )
     assert no_key.exit_code == 2 and "GEMINI_API_KEY" in no_key.output
