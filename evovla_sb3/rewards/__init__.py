@@ -1,0 +1,1 @@
+"""Reward math of EvoVLA, batched over environments: SAR tracking, hallucination rate, POE."""

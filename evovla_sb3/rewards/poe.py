@@ -1,0 +1,382 @@
+"""Pose-Based Object Exploration (paper section 3, "POE"): world models and curiosity rewards.
+
+``z`` is the 6-D gripper-to-object pose of :func:`evovla_sb3.rewards.pose.relative_pose`
+(translation m, axis-angle rad); ``a`` the 7-D env action in [-1, 1].
+
+* :class:`ForwardModel` ``f(z_t, a_t) -> z_hat_{t+1}`` predicts the **delta**: ``z_hat = z_t +
+  delta_scale * mlp([z_t, a_t])``, last layer zero-initialized (untrained model = "nothing
+  moves"). Per-step changes are <= 0.02 m / 0.1 rad (section 3 controller), so predicting them in
+  units of ``delta_scale`` keeps targets O(0.1-1) instead of regressing 1e-3 offsets on top of
+  0.1-sized absolute poses.
+* :class:`InverseModel` ``g(z_t, z_{t+1}) -> a_hat_t``; it receives the same 12 numbers but
+  re-expresses them internally as ``[z_t, (z_{t+1} - z_t) / delta_scale]`` for the same reason.
+* :class:`PoseCuriosity` owns both, one Adam over both (stepped every :meth:`PoseCuriosity.step`)
+  and a replay of recent transitions; it returns ``r_cur`` and ``r_base`` per env.
+
+Rewards (per env ``i``), with the prediction made *before* the update on this step:
+
+* raw ``r_cur_raw = eta / 2 * ||sg(z_hat) - z_{t+1}||^2`` (paper eq., physical units: ~1e-4 and
+  falling as the model learns, against r_stage ~0.05 per step).
+* normalized ``r_cur = eta * target_scale * e / rms(e)`` with ``e = ||sg(z_hat) - z_{t+1}||^2 / 2``
+  and ``rms(e)`` the running root-mean-square of every ``e`` seen so far, this step's included
+  (RND-style: divided, not centred, by an all-history scale). ``rms`` is the standard deviation
+  about zero of this non-negative quantity; unlike the centred std it needs no prior (SB3's
+  ``RunningMeanStd`` prior var = 1 swamps raw values whose variance is ~1e-8) and is never 0 after
+  the first nonzero error, so a 1-env first step gives exactly ``eta * target_scale``. ``eta``
+  would cancel inside the ratio, so it multiplies outside. A fresh model gives ~0.05 per step
+  (r_stage's scale); because the scale is all-history, ``r_cur`` then decays as the model learns,
+  which is the point of curiosity. ``normalize_reward=False`` returns the raw value.
+* ``L_F`` is the forward training loss (MSE over a replay batch and the 6 components, in units of
+  ``delta_scale``: ``mean(((z_{t+1} - z_t) / delta_scale - mlp)^2)``, measured on the batch before
+  each gradient step, averaged over ``updates_per_step``). ``L_F_bar`` is its EMA with weight
+  ``loss_ema`` (initialized to the first loss), ``r_base = ReLU(L_F_bar(t-1) - L_F_bar(t))``, the
+  same scalar for every env (0 on the first step and whenever no update runs).
+
+There is no per-env state (the models and statistics are shared; the previous pose is the
+wrapper's business), so :meth:`PoseCuriosity.reset` only validates its mask.
+
+Determinism: weights are initialized from ``torch.Generator`` seeded with ``seed`` (the global
+torch RNG is untouched) and replay batches are drawn from ``np.random.default_rng(seed)``; nothing
+else is random, so the same seed and inputs give bit-identical outputs on one device.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from evovla_sb3.errors import InvalidConfigError
+from evovla_sb3.rewards.pose import InvalidPoseError
+
+Z_DIM = 6
+A_DIM = 7
+
+
+def _mlp(n_in: int, n_out: int, width: int, generator: torch.Generator | None) -> nn.Sequential:
+    """Linear + LayerNorm + ReLU, twice, then Linear; ``generator`` seeds the init."""
+    layers = nn.Sequential(
+        nn.Linear(n_in, width),
+        nn.LayerNorm(width),
+        nn.ReLU(),
+        nn.Linear(width, width),
+        nn.LayerNorm(width),
+        nn.ReLU(),
+        nn.Linear(width, n_out),
+    )
+    if generator is not None:  # same scheme as nn.Linear.reset_parameters, seeded locally
+        for m in layers:
+            if isinstance(m, nn.Linear):
+                bound = 1.0 / math.sqrt(m.in_features)
+                with torch.no_grad():
+                    m.weight.uniform_(-bound, bound, generator=generator)
+                    m.bias.uniform_(-bound, bound, generator=generator)
+    return layers
+
+
+class ForwardModel(nn.Module):
+    """``f(z_t, a_t) = z_t + delta_scale * mlp([z_t, a_t])``: 13 -> width -> width -> 6."""
+
+    def __init__(
+        self,
+        width: int = 256,
+        delta_scale: float = 0.05,
+        z_dim: int = Z_DIM,
+        a_dim: int = A_DIM,
+        generator: torch.Generator | None = None,
+    ):
+        super().__init__()
+        self.delta_scale = float(delta_scale)
+        self.net = _mlp(z_dim + a_dim, z_dim, width, generator)
+        with torch.no_grad():  # untrained prediction: no change
+            self.net[-1].weight.zero_()
+            self.net[-1].bias.zero_()
+
+    def delta(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        """Predicted ``(z_{t+1} - z_t) / delta_scale``, shape ``(n, 6)``."""
+        return self.net(torch.cat([z, a], dim=-1))
+
+    def forward(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        """Predicted ``z_{t+1}``, shape ``(n, 6)``."""
+        return z + self.delta_scale * self.delta(z, a)
+
+
+class InverseModel(nn.Module):
+    """``g(z_t, z_{t+1}) -> a_t``: 12 -> width -> width -> 7 (input re-expressed, see module)."""
+
+    def __init__(
+        self,
+        width: int = 256,
+        delta_scale: float = 0.05,
+        z_dim: int = Z_DIM,
+        a_dim: int = A_DIM,
+        generator: torch.Generator | None = None,
+    ):
+        super().__init__()
+        self.delta_scale = float(delta_scale)
+        self.net = _mlp(2 * z_dim, a_dim, width, generator)
+
+    def forward(self, z: torch.Tensor, z_next: torch.Tensor) -> torch.Tensor:
+        """Predicted action ``(n, 7)``."""
+        return self.net(torch.cat([z, (z_next - z) / self.delta_scale], dim=-1))
+
+
+@dataclass
+class POEConfig:
+    """POE hyperparameters (paper Table 7 where it gives them); validated on construction.
+
+    Attributes:
+        lr: Adam learning rate of the world models (paper: 1e-3).
+        width: hidden width of both MLPs (paper: 256).
+        eta: curiosity scale in ``r_cur = eta / 2 * ||.||^2`` (paper: 1.0).
+        lambda_forward: weight of ``L_F`` in the world-model loss (paper: 1.0).
+        lambda_inverse: weight of ``L_I`` (paper: 0.1).
+        replay_size: ring-buffer capacity in transitions (recent ones overwrite the oldest).
+        batch_size: transitions per gradient step, drawn uniformly with replacement.
+        updates_per_step: gradient steps per :meth:`PoseCuriosity.step` call (0 freezes the models).
+        loss_ema: EMA weight of the smoothed forward loss ``L_F_bar`` in (0, 1].
+        delta_scale: unit (m and rad per step) of the models' predicted pose change, > 0.
+        normalize_reward: divide ``r_cur`` by the running RMS of the raw errors (module doc).
+        target_scale: typical size of the normalized ``r_cur`` (times ``eta``), > 0.
+        norm_eps: floor added to the running RMS, > 0.
+    """
+
+    lr: float = 1e-3
+    width: int = 256
+    eta: float = 1.0
+    lambda_forward: float = 1.0
+    lambda_inverse: float = 0.1
+    replay_size: int = 4096
+    batch_size: int = 256
+    updates_per_step: int = 1
+    loss_ema: float = 0.05
+    delta_scale: float = 0.05
+    normalize_reward: bool = True
+    target_scale: float = 0.1
+    norm_eps: float = 1e-12
+
+    def __post_init__(self) -> None:
+        def bad(name: str, rule: str) -> InvalidConfigError:
+            return InvalidConfigError(f"POEConfig.{name}={getattr(self, name)!r}: must be {rule}")
+
+        for name in ("lr", "delta_scale", "target_scale", "norm_eps"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not (0 < v < math.inf):
+                raise bad(name, "a finite number > 0")
+        for name in ("eta", "lambda_forward", "lambda_inverse"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not (0 <= v < math.inf):
+                raise bad(name, "a finite number >= 0")
+        for name, low in (("width", 1), ("replay_size", 1), ("batch_size", 1)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < low:
+                raise bad(name, f"an int >= {low}")
+        v = self.updates_per_step
+        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+            raise bad("updates_per_step", "an int >= 0 (0 freezes the world models)")
+        v = self.loss_ema
+        if isinstance(v, bool) or not isinstance(v, int | float) or not (0 < v <= 1):
+            raise bad("loss_ema", "in (0, 1]")
+        if not isinstance(self.normalize_reward, bool):
+            raise bad("normalize_reward", "True or False")
+
+
+class PoseCuriosity:
+    """Online forward/inverse world models over relative poses; curiosity and progress rewards.
+
+    Args:
+        config: :class:`POEConfig` (defaults when None).
+        seed: seeds the weight init and the replay sampling (module doc, "Determinism").
+        device: torch device of the models (the replay stays in host memory).
+    """
+
+    def __init__(self, config: POEConfig | None = None, seed: int = 0, device="cpu"):
+        self.config = config if config is not None else POEConfig()
+        if not isinstance(self.config, POEConfig):
+            raise InvalidConfigError(f"config={config!r} must be a POEConfig or None")
+        cfg = self.config
+        self.device = torch.device(device)
+        gen = torch.Generator().manual_seed(int(seed))
+        self.forward_model = ForwardModel(cfg.width, cfg.delta_scale, generator=gen).to(self.device)
+        self.inverse_model = InverseModel(cfg.width, cfg.delta_scale, generator=gen).to(self.device)
+        self.optimizer = torch.optim.Adam(
+            list(self.forward_model.parameters()) + list(self.inverse_model.parameters()),
+            lr=cfg.lr,
+        )
+        self.rng = np.random.default_rng(int(seed))
+        n = cfg.replay_size
+        self._z = np.zeros((n, Z_DIM), np.float32)
+        self._a = np.zeros((n, A_DIM), np.float32)
+        self._z_next = np.zeros((n, Z_DIM), np.float32)
+        self._ptr = 0
+        self._size = 0
+        # running mean of e^2 over all values seen (for the RMS normalization)
+        self._sq_mean, self._sq_count = 0.0, 0
+        self.loss_forward_bar: float | None = None
+        self.num_updates = 0
+
+    # ------------------------------------------------------------------ inputs
+    @staticmethod
+    def _check(name: str, x, width: int, n: int | None) -> np.ndarray:
+        if isinstance(x, torch.Tensor):
+            x = x.detach().cpu().numpy()
+        a = np.asarray(x, dtype=np.float32)
+        if a.ndim != 2 or a.shape[1] != width or (n is not None and a.shape[0] != n):
+            raise InvalidPoseError(
+                f"{name} has shape {a.shape}; expected ({'n_envs' if n is None else n}, {width})"
+                " with the same n_envs for z_t, a_t and z_next"
+            )
+        if not np.all(np.isfinite(a)):
+            raise InvalidPoseError(f"{name} holds NaN or infinite values; all must be finite")
+        return a
+
+    # ------------------------------------------------------------------ replay
+    def _add(self, z: np.ndarray, a: np.ndarray, z_next: np.ndarray) -> None:
+        cap = self.config.replay_size
+        if len(z) > cap:  # more envs than capacity: keep the last ones
+            z, a, z_next = z[-cap:], a[-cap:], z_next[-cap:]
+        idx = (self._ptr + np.arange(len(z))) % cap
+        self._z[idx], self._a[idx], self._z_next[idx] = z, a, z_next
+        self._ptr = int((self._ptr + len(z)) % cap)
+        self._size = int(min(self._size + len(z), cap))
+
+    def _update(self) -> tuple[float, float]:
+        """``updates_per_step`` Adam steps; mean (pre-step) forward and inverse batch losses."""
+        cfg = self.config
+        lf_sum = li_sum = 0.0
+        for _ in range(cfg.updates_per_step):
+            idx = self.rng.integers(0, self._size, cfg.batch_size)
+            z, a, zn = (
+                torch.from_numpy(buf[idx]).to(self.device)
+                for buf in (self._z, self._a, self._z_next)
+            )
+            target = (zn - z) / cfg.delta_scale
+            loss_f = torch.mean((self.forward_model.delta(z, a) - target) ** 2)
+            loss_i = torch.mean((self.inverse_model(z, zn) - a) ** 2)
+            loss = cfg.lambda_forward * loss_f + cfg.lambda_inverse * loss_i
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            self.optimizer.step()
+            lf_sum += float(loss_f.detach())
+            li_sum += float(loss_i.detach())
+            self.num_updates += 1
+        k = cfg.updates_per_step
+        return lf_sum / k, li_sum / k
+
+    def _update_rms(self, x: np.ndarray) -> float:
+        """Fold ``x`` into the running mean of squares; return the running RMS."""
+        self._sq_count += x.size
+        self._sq_mean += (float(np.mean(x**2)) - self._sq_mean) * x.size / self._sq_count
+        return math.sqrt(self._sq_mean)
+
+    # ------------------------------------------------------------------ API
+    def step(self, z_t, a_t, z_next) -> dict:
+        """Score the transitions, store them and train; see the module doc for every quantity.
+
+        Args:
+            z_t, z_next: ``(n_envs, 6)`` relative poses before and after the action.
+            a_t: ``(n_envs, 7)`` actions.
+
+        Returns:
+            dict with ``r_cur`` and ``r_cur_raw`` (``(n_envs,)`` float64), ``r_base``
+            (``(n_envs,)``, one value broadcast), ``loss_forward_bar`` (``L_F_bar(t)``),
+            ``loss_forward`` and ``loss_inverse`` (this step's batch losses; NaN when no
+            update ran), floats.
+        """
+        cfg = self.config
+        z = self._check("z_t", z_t, Z_DIM, None)
+        n = len(z)
+        a = self._check("a_t", a_t, A_DIM, n)
+        zn = self._check("z_next", z_next, Z_DIM, n)
+
+        with torch.no_grad():
+            z_hat = self.forward_model(
+                torch.from_numpy(z).to(self.device), torch.from_numpy(a).to(self.device)
+            )
+        err = np.sum((z_hat.cpu().numpy().astype(np.float64) - zn) ** 2, axis=1)
+        r_raw = cfg.eta / 2.0 * err
+        if cfg.normalize_reward:
+            rms = self._update_rms(err / 2.0) + cfg.norm_eps
+            r_cur = cfg.eta * cfg.target_scale * (err / 2.0) / rms
+        else:
+            r_cur = r_raw.copy()
+
+        self._add(z, a, zn)
+        r_base = 0.0
+        loss_f = loss_i = math.nan
+        if cfg.updates_per_step > 0:
+            loss_f, loss_i = self._update()
+            prev = self.loss_forward_bar
+            if prev is None:
+                self.loss_forward_bar = loss_f
+            else:
+                self.loss_forward_bar = (1 - cfg.loss_ema) * prev + cfg.loss_ema * loss_f
+                r_base = max(prev - self.loss_forward_bar, 0.0)
+        bar = math.nan if self.loss_forward_bar is None else self.loss_forward_bar
+        return {
+            "r_cur": r_cur,
+            "r_cur_raw": r_raw,
+            "r_base": np.full(n, r_base),
+            "loss_forward_bar": bar,
+            "loss_forward": loss_f,
+            "loss_inverse": loss_i,
+        }
+
+    def reset(self, mask=None) -> None:
+        """Episode reset of the envs in ``mask``: POE keeps no per-env state, so a no-op.
+
+        Accepted for the wrapper's uniform reset protocol; ``mask`` must be None or 1-D bool.
+        """
+        if mask is not None and np.asarray(mask).ndim != 1:
+            raise InvalidPoseError(f"mask has shape {np.asarray(mask).shape}; expected (n_envs,)")
+
+    def state_dict(self) -> dict:
+        """Everything needed to continue bit-identically: models, optimizer, replay, RNG, stats.
+
+        Holds only tensors, Python numbers, strings and dicts, so ``torch.save`` and
+        ``torch.load(weights_only=True)`` round-trip it.
+        """
+        return {
+            "config": asdict(self.config),
+            "forward_model": copy.deepcopy(self.forward_model.state_dict()),
+            "inverse_model": copy.deepcopy(self.inverse_model.state_dict()),
+            "optimizer": copy.deepcopy(self.optimizer.state_dict()),
+            "replay": {
+                "z": torch.from_numpy(self._z.copy()),
+                "a": torch.from_numpy(self._a.copy()),
+                "z_next": torch.from_numpy(self._z_next.copy()),
+                "ptr": self._ptr,
+                "size": self._size,
+            },
+            "rng": copy.deepcopy(self.rng.bit_generator.state),
+            "reward_rms": {"sq_mean": self._sq_mean, "count": self._sq_count},
+            "loss_forward_bar": self.loss_forward_bar,
+            "num_updates": self.num_updates,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore :meth:`state_dict` output; the config must match this instance's."""
+        if state.get("config") != asdict(self.config):
+            raise InvalidConfigError(
+                f"checkpoint POE config {state.get('config')} differs from this instance's "
+                f"{asdict(self.config)}: build PoseCuriosity(POEConfig(**state['config']))"
+            )
+        self.forward_model.load_state_dict(state["forward_model"])
+        self.inverse_model.load_state_dict(state["inverse_model"])
+        self.optimizer.load_state_dict(copy.deepcopy(state["optimizer"]))
+        rep = state["replay"]
+        self._z = rep["z"].cpu().numpy().astype(np.float32, copy=True)
+        self._a = rep["a"].cpu().numpy().astype(np.float32, copy=True)
+        self._z_next = rep["z_next"].cpu().numpy().astype(np.float32, copy=True)
+        self._ptr, self._size = int(rep["ptr"]), int(rep["size"])
+        self.rng = np.random.default_rng()
+        self.rng.bit_generator.state = copy.deepcopy(state["rng"])
+        rms = state["reward_rms"]
+        self._sq_mean, self._sq_count = float(rms["sq_mean"]), int(rms["count"])
+        bar = state["loss_forward_bar"]
+        self.loss_forward_bar = None if bar is None else float(bar)
+        self.num_updates = int(state["num_updates"])

@@ -1,0 +1,397 @@
+"""Stage-Aligned Reward (SAR): contrastive stage scores, temporal smoothing and stage gating.
+
+Everything here is pure numpy (float64), batched over ``n`` environments, and has no knowledge of
+scorers or wrappers: a wrapper computes the similarity triplets, calls :func:`stage_scores`, and
+feeds the scores to one :class:`StageTracker` per vector env.
+
+Equations (paper section 3, DESIGN section 5), for env ``i``, stage ``k`` and step ``t``::
+
+    u_k(t)      = sigmoid((s+_k(t) - max(s-_k(t), s_h_k(t))) / tau)          # tau DIVIDES
+    u_bar_k(t)  = (1 - alpha) * u_bar_k(t-1) + alpha * u_k(t),  u_bar_k(0) = 0
+    r_stage(t)  = u_bar_kappa(t) - u_bar_kappa(t-1),  kappa = kappa_t (the stage active at t)
+
+The paper writes ``sigmoid(tau * margin)``; with tau = 0.05 and cosine margins of a few hundredths
+that pins ``u`` at 0.5 +- 0.003 (the official code's bug, DESIGN section 11), so tau is a
+temperature and divides. ``use_hard_negatives=False`` is the paper's ablation: only ``s-``
+competes with ``s+``. ``smoothing=False`` is the no-temporal-smoothing ablation: ``u_bar = u``.
+
+Stage gating (window ``m = 8``). The paper advances when the window *average* of r_stage exceeds
+0.15, which can never fire: with alpha = 0.05 and u in [0, 1], one r_stage is at most 0.05.
+Following DESIGN section 5, the gate uses the window *sum*, which telescopes::
+
+    G_i(t) = sum_{j=t-m+1..t} r_stage(j) = u_bar_kappa(t) - u_bar_kappa(t-m)
+
+and env ``i`` advances (``kappa += 1``) at step ``t`` when all of these hold:
+
+1. the current stage has been active for at least ``m`` scored steps (the window is full; a
+   partial window would let a single jump pass a stage, which the window exists to prevent);
+2. ``G_i(t) > gate_threshold`` (sustained progress of the smoothed score, 0.15 by default);
+3. ``u_kappa(t) > theta`` (the raw score is high *now*, 0.7 by default, the HR threshold), so
+   progress that has stalled below the "completed" level does not pass a stage.
+
+On an advance the window restarts for the new stage: its next ``m`` steps are measured from the
+new stage's ``u_bar`` at the advance step. The EMA of *every* stage is updated at every step, so
+the first r_stage of a new stage is still a one-step EMA difference.
+
+Consequences worth knowing (asserted in the tests): a constant high score from the start looks
+like progress while the EMA warms up from 0, so with alpha = 0.05 and u = 0.9 everywhere the gate
+passes stage 0 at step 8 and stage 1 at step 16 (window sums 0.303 and 0.201) and then stalls for
+ever (0.133 and falling). Scores oscillating 0.95 / 0.05 from the very start also pass stage 0
+during that warm-up (at step 9), but once the EMA has settled an oscillating score never
+advances, and neither does a constant low one. The warm-up is kept on purpose: a stage already
+satisfied at reset must still be passable, and only progress (not a steady level) can pass it.
+
+The last stage: ``kappa`` is capped at ``K - 1`` and the gate is not evaluated there (the paper's
+``min(kappa + 1, K)`` would leave no active stage to score). Task success comes from the
+extrinsic reward, not from passing the last stage.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from evovla_sb3.errors import EvoVLAError, InvalidConfigError
+
+__all__ = [
+    "SARConfig",
+    "ScoreShapeError",
+    "StageCountMismatchError",
+    "StageTracker",
+    "sigmoid",
+    "stage_scores",
+]
+
+
+class ScoreShapeError(EvoVLAError, ValueError):
+    """An array of scores or similarities with the wrong shape, dtype or non-finite values."""
+
+
+class StageCountMismatchError(EvoVLAError, ValueError):
+    """Scores for a number of stages other than the one the tracker was built with."""
+
+
+def _positive_finite(name: str, value: Any, fix: str) -> float:
+    """Return ``value`` as a float, or raise InvalidConfigError unless it is finite and > 0."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise InvalidConfigError(f"{name} must be a real number > 0, got {value!r}; {fix}")
+    value = float(value)
+    if not math.isfinite(value) or value <= 0.0:
+        raise InvalidConfigError(f"{name} must be finite and > 0, got {value!r}; {fix}")
+    return value
+
+
+def _unit_threshold(name: str, value: Any, fix: str) -> float:
+    """Return ``value`` as a float, or raise InvalidConfigError unless it lies in [0, 1)."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise InvalidConfigError(f"{name} must be a real number in [0, 1), got {value!r}; {fix}")
+    value = float(value)
+    if not (0.0 <= value < 1.0):
+        raise InvalidConfigError(f"{name} must lie in [0, 1), got {value!r}; {fix}")
+    return value
+
+
+def sigmoid(x: np.ndarray) -> np.ndarray:
+    """Numerically stable logistic function, float64."""
+    x = np.asarray(x, dtype=np.float64)
+    return np.exp(-np.logaddexp(0.0, -x))
+
+
+def stage_scores(
+    similarity: np.ndarray, tau: float = 0.05, use_hard_negatives: bool = True
+) -> np.ndarray:
+    """Stage scores ``u`` of shape (n, K) from cosine similarities of shape (n, K, 3).
+
+    ``similarity[..., 0]`` is ``s+`` (positive text), ``[..., 1]`` is ``s-`` (negative) and
+    ``[..., 2]`` is ``s_h`` (hard negative). ``u = sigmoid((s+ - max(s-, s_h)) / tau)``; with
+    ``use_hard_negatives=False`` the margin is ``s+ - s-`` (the paper's ablation).
+
+    >>> float(stage_scores(np.array([[[0.30, 0.20, 0.25]]]))[0, 0])  # sigmoid(0.05 / 0.05)
+    0.7310585786300049
+    """
+    tau = _positive_finite("tau", tau, "use a temperature such as 0.05 (it divides the margin)")
+    sim = np.asarray(similarity, dtype=np.float64)
+    if sim.ndim != 3 or sim.shape[2] != 3:
+        raise ScoreShapeError(
+            f"similarity must have shape (n_envs, num_stages, 3) holding [positive, negative, "
+            f"hard_negative] cosine similarities, got shape {sim.shape}; stack the three "
+            f"similarities of each stage on the last axis"
+        )
+    if not np.all(np.isfinite(sim)):
+        raise ScoreShapeError(
+            "similarity holds NaN or infinite values; check the image and text embeddings "
+            "(a zero-norm embedding gives NaN cosine similarities)"
+        )
+    pos, neg, hard = sim[..., 0], sim[..., 1], sim[..., 2]
+    rival = np.maximum(neg, hard) if use_hard_negatives else neg
+    return sigmoid((pos - rival) / tau)
+
+
+@dataclass
+class SARConfig:
+    """Hyperparameters of SAR smoothing and gating (paper Table 7, DESIGN sections 5 and 8).
+
+    Attributes:
+        tau: temperature of the contrastive score, > 0; the margin is divided by it. Default 0.05.
+        alpha: EMA rate of the temporal smoothing, in (0, 1]; 1 keeps only the newest score.
+            Default 0.05.
+        window: gating window ``m`` in steps, an int >= 1; the gate compares the smoothed score
+            of the active stage with its value ``window`` steps earlier. Default 8.
+        gate_threshold: the window sum of r_stage (= ``u_bar(t) - u_bar(t - window)``) must
+            exceed this to advance, in [0, 1). Default 0.15.
+        theta: the active stage's raw score must exceed this at the advance step, in [0, 1);
+            the same "high score" threshold as the Hallucination Rate. Default 0.7.
+        smoothing: True applies the EMA; False is the no-smoothing ablation (``u_bar = u``).
+            Default True.
+        use_hard_negatives: True uses ``max(s-, s_h)`` as the rival similarity; False is the
+            no-hard-negatives ablation (``s-`` only). Used by :meth:`scores`. Default True.
+    """
+
+    tau: float = 0.05
+    alpha: float = 0.05
+    window: int = 8
+    gate_threshold: float = 0.15
+    theta: float = 0.7
+    smoothing: bool = True
+    use_hard_negatives: bool = True
+
+    def __post_init__(self) -> None:
+        """Validate every field; raise InvalidConfigError naming the value and the fix."""
+        self.tau = _positive_finite("SARConfig.tau", self.tau, "the paper uses 0.05")
+        if isinstance(self.alpha, bool) or not isinstance(self.alpha, numbers.Real):
+            raise InvalidConfigError(
+                f"SARConfig.alpha must be a real number in (0, 1], got {self.alpha!r}; "
+                f"the paper uses 0.05"
+            )
+        self.alpha = float(self.alpha)
+        if not (0.0 < self.alpha <= 1.0):
+            raise InvalidConfigError(
+                f"SARConfig.alpha must lie in (0, 1], got {self.alpha!r}; the paper uses 0.05 "
+                f"(use smoothing=False, not alpha=0, to disable smoothing)"
+            )
+        if (
+            isinstance(self.window, bool)
+            or not isinstance(self.window, numbers.Integral)
+            or self.window < 1
+        ):
+            raise InvalidConfigError(
+                f"SARConfig.window must be an int >= 1, got {self.window!r}; the paper uses 8"
+            )
+        self.window = int(self.window)
+        self.gate_threshold = _unit_threshold(
+            "SARConfig.gate_threshold", self.gate_threshold, "the default is 0.15 (a window sum)"
+        )
+        self.theta = _unit_threshold("SARConfig.theta", self.theta, "the paper uses 0.7")
+        for name in ("smoothing", "use_hard_negatives"):
+            if not isinstance(getattr(self, name), bool | np.bool_):
+                raise InvalidConfigError(
+                    f"SARConfig.{name} must be True or False, got {getattr(self, name)!r}"
+                )
+            setattr(self, name, bool(getattr(self, name)))
+
+    def scores(self, similarity: np.ndarray) -> np.ndarray:
+        """:func:`stage_scores` with this config's ``tau`` and ``use_hard_negatives``."""
+        return stage_scores(similarity, tau=self.tau, use_hard_negatives=self.use_hard_negatives)
+
+
+class StageTracker:
+    """Batched SAR state: active stage, smoothed scores, gating window and r_stage.
+
+    State per env ``i``: ``kappa[i]`` (first stage not yet passed, starts at 0), ``u_bar[i]``
+    (EMA of all K stage scores, starts at 0) and a window of the last ``window + 1`` values of
+    ``u_bar[i, kappa[i]]`` (so the window sum of r_stage is an exact difference).
+
+    Example:
+        >>> import numpy as np
+        >>> tracker = StageTracker(n_envs=2, num_stages=3)
+        >>> u = np.array([[0.9, 0.1, 0.1], [0.2, 0.1, 0.1]])
+        >>> for _ in range(8):
+        ...     out = tracker.step(u)
+        >>> out["kappa"].tolist(), out["advanced"].tolist()  # env 0 passed stage 0 at step 8
+        ([1, 0], [True, False])
+        >>> round(float(out["r_stage"][0]), 6)  # u_bar_0(8) - u_bar_0(7) = 0.05*0.9*0.95**7
+        0.031425
+        >>> tracker.reset(np.array([True, False]))
+        >>> tracker.kappa.tolist()
+        [0, 0]
+    """
+
+    def __init__(self, n_envs: int, num_stages: int, config: SARConfig | None = None) -> None:
+        """Build a tracker for ``n_envs`` environments and a dictionary of ``num_stages``."""
+        for name, value in (("n_envs", n_envs), ("num_stages", num_stages)):
+            if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
+                raise InvalidConfigError(f"{name} must be an int >= 1, got {value!r}")
+        if config is not None and not isinstance(config, SARConfig):
+            raise InvalidConfigError(
+                f"config must be a SARConfig or None, got {type(config).__name__}; "
+                f"build one with SARConfig(...)"
+            )
+        self.n_envs = int(n_envs)
+        self.num_stages = int(num_stages)
+        self.config = config if config is not None else SARConfig()
+        m = self.config.window
+        self.kappa = np.zeros(self.n_envs, dtype=np.int64)
+        self.u_bar = np.zeros((self.n_envs, self.num_stages), dtype=np.float64)
+        # hist[:, -1] is u_bar_kappa(t); hist[:, -1 - j] is u_bar_kappa(t - j) for j <= count.
+        self.hist = np.zeros((self.n_envs, m + 1), dtype=np.float64)
+        # Number of r_stage values in the current stage's window (0..window).
+        self.count = np.zeros(self.n_envs, dtype=np.int64)
+
+    # ------------------------------------------------------------------ validation helpers
+    def _check_scores(self, u: Any) -> np.ndarray:
+        """Return ``u`` as float64 (n_envs, num_stages), or raise a typed error."""
+        arr = np.asarray(u, dtype=np.float64)
+        if arr.ndim != 2:
+            raise ScoreShapeError(
+                f"u must have shape (n_envs, num_stages) = ({self.n_envs}, {self.num_stages}), "
+                f"got shape {arr.shape}; pass one row of stage scores per env"
+            )
+        if arr.shape[1] != self.num_stages:
+            raise StageCountMismatchError(
+                f"u holds scores for {arr.shape[1]} stages but this tracker was built for "
+                f"{self.num_stages}; score with the stage dictionary the tracker was built with "
+                f"(or build a new StageTracker with num_stages={arr.shape[1]})"
+            )
+        if arr.shape[0] != self.n_envs:
+            raise ScoreShapeError(
+                f"u holds {arr.shape[0]} env rows but this tracker was built for "
+                f"n_envs={self.n_envs}; pass one row per env of the vector env"
+            )
+        if not np.all(np.isfinite(arr)) or np.any(arr < 0.0) or np.any(arr > 1.0):
+            raise ScoreShapeError(
+                "u must hold finite stage scores in [0, 1]; compute them with stage_scores()"
+            )
+        return arr
+
+    def _check_mask(self, mask: Any) -> np.ndarray:
+        """Return ``mask`` as a bool (n_envs,) array (None means every env)."""
+        if mask is None:
+            return np.ones(self.n_envs, dtype=bool)
+        arr = np.asarray(mask)
+        if arr.shape != (self.n_envs,) or arr.dtype != np.bool_:
+            raise ScoreShapeError(
+                f"mask must be a bool array of shape ({self.n_envs},), got dtype {arr.dtype} and "
+                f"shape {arr.shape}; pass e.g. the vector env's `dones`"
+            )
+        return arr
+
+    # ------------------------------------------------------------------ core API
+    def step(self, u: np.ndarray) -> dict[str, np.ndarray]:
+        """Update with scores ``u`` (n_envs, K); return r_stage, u_kappa, kappa and advanced.
+
+        Returned arrays, all of shape (n_envs,):
+            ``r_stage``: ``u_bar_kappa(t) - u_bar_kappa(t-1)`` for the stage active at t.
+            ``u_kappa``: the raw score of that stage, ``u[i, kappa_scored[i]]`` (for HR).
+            ``kappa_scored``: the stage active at t, before any advance.
+            ``kappa``: the active stage after this step (the ``stage`` observation).
+            ``advanced``: True where the gate fired at this step (then kappa = kappa_scored + 1).
+        """
+        u = self._check_scores(u)
+        cfg = self.config
+        rows = np.arange(self.n_envs)
+        k = self.kappa.copy()
+
+        prev = self.u_bar[rows, k]
+        if cfg.smoothing:
+            self.u_bar = (1.0 - cfg.alpha) * self.u_bar + cfg.alpha * u
+        else:
+            self.u_bar = u.copy()
+        cur = self.u_bar[rows, k]
+        r_stage = cur - prev
+        u_kappa = u[rows, k]
+
+        self.hist[:, :-1] = self.hist[:, 1:]
+        self.hist[:, -1] = cur
+        self.count = np.minimum(self.count + 1, cfg.window)
+
+        window_sum = cur - self.hist[:, 0]
+        advanced = (
+            (self.count >= cfg.window)
+            & (window_sum > cfg.gate_threshold)
+            & (u_kappa > cfg.theta)
+            & (k < self.num_stages - 1)
+        )
+        if np.any(advanced):
+            self.kappa[advanced] += 1
+            # Restart the window: the new stage's next window is measured from u_bar now.
+            self.hist[advanced] = self.u_bar[rows[advanced], self.kappa[advanced]][:, None]
+            self.count[advanced] = 0
+
+        return {
+            "r_stage": r_stage,
+            "u_kappa": u_kappa,
+            "kappa_scored": k,
+            "kappa": self.kappa.copy(),
+            "advanced": advanced,
+        }
+
+    def reset(self, mask: np.ndarray | None = None) -> None:
+        """Reset kappa, EMA and window of the envs where ``mask`` is True (None: all envs)."""
+        mask = self._check_mask(mask)
+        self.kappa[mask] = 0
+        self.u_bar[mask] = 0.0
+        self.hist[mask] = 0.0
+        self.count[mask] = 0
+
+    def window_sum(self) -> np.ndarray:
+        """Current window sum of r_stage per env, ``u_bar_kappa(t) - u_bar_kappa(t - count)``."""
+        oldest = self.hist[np.arange(self.n_envs), self.config.window - self.count]
+        return self.u_bar[np.arange(self.n_envs), self.kappa] - oldest
+
+    # ------------------------------------------------------------------ checkpoints
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """Copies of the state as numpy arrays (for checkpoint bundles)."""
+        return {
+            "kappa": self.kappa.copy(),
+            "u_bar": self.u_bar.copy(),
+            "hist": self.hist.copy(),
+            "count": self.count.copy(),
+        }
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        """Restore a :meth:`state_dict`; raise a typed error if it does not fit this tracker."""
+        expected = {
+            "kappa": (self.n_envs,),
+            "u_bar": (self.n_envs, self.num_stages),
+            "hist": (self.n_envs, self.config.window + 1),
+            "count": (self.n_envs,),
+        }
+        missing = sorted(set(expected) - set(state))
+        if missing:
+            raise ScoreShapeError(
+                f"tracker state lacks {missing}; pass a dict made by StageTracker.state_dict()"
+            )
+        arrays = {name: np.asarray(state[name]) for name in expected}
+        if arrays["u_bar"].ndim == 2 and arrays["u_bar"].shape[1] != self.num_stages:
+            raise StageCountMismatchError(
+                f"tracker state holds {arrays['u_bar'].shape[1]} stages but this tracker was "
+                f"built for {self.num_stages}; rebuild it with the checkpoint's stage dictionary"
+            )
+        for name, shape in expected.items():
+            if arrays[name].shape != shape:
+                raise ScoreShapeError(
+                    f"tracker state '{name}' has shape {arrays[name].shape}, expected {shape} "
+                    f"(n_envs={self.n_envs}, num_stages={self.num_stages}, "
+                    f"window={self.config.window}); rebuild the tracker with the checkpoint's "
+                    f"n_envs, dictionary and SARConfig"
+                )
+        kappa = arrays["kappa"].astype(np.int64)
+        count = arrays["count"].astype(np.int64)
+        if np.any(kappa < 0) or np.any(kappa >= self.num_stages):
+            raise ScoreShapeError(
+                f"tracker state 'kappa' must lie in [0, {self.num_stages - 1}], got "
+                f"{kappa.tolist()}; the checkpoint does not match this dictionary"
+            )
+        if np.any(count < 0) or np.any(count > self.config.window):
+            raise ScoreShapeError(
+                f"tracker state 'count' must lie in [0, {self.config.window}], got "
+                f"{count.tolist()}; the checkpoint does not match this SARConfig.window"
+            )
+        self.kappa = kappa.copy()
+        self.u_bar = arrays["u_bar"].astype(np.float64).copy()
+        self.hist = arrays["hist"].astype(np.float64).copy()
+        self.count = count.copy()
