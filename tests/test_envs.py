@@ -187,3 +187,16 @@ def test_observations_stay_in_space_under_extreme_actions(task, make):
         assert env.observation_space.contains(obs), f"step {step}"
         if terminated or truncated:
             obs, _ = env.reset(seed=step)
+
+
+def test_rendering_then_torch_optimizer_does_not_crash():
+    """Mesa's LLVM loaded before triton's used to segfault the first torch optimizer."""
+    code = (
+        "import evovla_sb3, torch\n"
+        "env = evovla_sb3.make_env('stack', obs_mode='pixels', image_size=32)\n"
+        "env.reset(seed=0); env.close()\n"
+        "torch.optim.Adam([torch.zeros(1, requires_grad=True)])\n"
+        "print('ok')\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0 and "ok" in out.stdout, out.stderr[-2000:]

@@ -19,6 +19,7 @@ Observation (a ``Dict``; which keys depends on ``obs_mode``):
 from __future__ import annotations
 
 import atexit
+import contextlib
 import os
 import weakref
 from abc import ABC, abstractmethod
@@ -78,11 +79,28 @@ def _image_hw(image_size) -> tuple[int, int]:
 # renderer exists, i.e. after mujoco.egl registered its own eglTerminate hook, so it runs first.
 _LIVE_ENVS: weakref.WeakSet = weakref.WeakSet()
 _EXIT_HOOK_REGISTERED = False
+_LLVM_ORDER_FIXED = False
 
 
 def _close_live_envs() -> None:
     for env in list(_LIVE_ENVS):
         env.close()
+
+
+def _load_llvm_users_first() -> None:
+    """Import torch's compiler stack (and the LLVM inside triton) before the first GL context.
+
+    Mesa's software renderer (llvmpipe) loads its own LLVM. If it is loaded first, the later
+    import of triton, which torch does when the first optimizer is built (e.g. by PPO), crashes
+    the process with a segmentation fault (measured here: GL context, then ``torch.optim.Adam``).
+    The other order works, so the one-off ~1 s import happens here, once, before any renderer.
+    """
+    global _LLVM_ORDER_FIXED
+    if _LLVM_ORDER_FIXED:
+        return
+    _LLVM_ORDER_FIXED = True
+    with contextlib.suppress(ImportError):
+        import torch._dynamo  # noqa: F401
 
 
 def _track_renderer_owner(env) -> None:
@@ -273,6 +291,7 @@ class DiscoverseEnv(gym.Env, ABC):
         hw = self.image_hw if hw is None else hw
         renderer = self._renderers.get(hw)
         if renderer is None:
+            _load_llvm_users_first()
             try:
                 renderer = mujoco.Renderer(self.model, *hw)
             except mujoco.FatalError as err:

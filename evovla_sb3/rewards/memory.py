@@ -1,0 +1,420 @@
+"""Long-Horizon Memory (paper section 3, "LHM"; DESIGN section 5): selective context, gated fusion.
+
+Batched over ``n`` environments (torch). Every env owns a store of ``L`` items ``m_i`` of size
+``d`` with insertion timestamps ``tau_i`` (in steps of that env's episode), selection counts and
+a valid flag. One :meth:`LongHorizonMemory.step` per env step does, for env ``e`` at its step
+``t`` (``t = 0`` right after a reset)::
+
+    x      = LN(P latent)                      # linear projection to d, LayerNorm (no affine)
+    q      = Wq x,   k_i = Wk (m_i + PE(t - tau_i)),   v_i = Wv m_i     # PE: sinusoidal of age
+    a_i    = softmax_i(<q, k_i> / sqrt(d))     # over the env's *valid* items only
+    S      = TopK(a, K)                        # fewer than K while the store holds fewer items
+    h      = sum_{i in S} a~_i v_i,   a~_i = a_i / sum_{j in S} a_j     # renormalized over S
+    g      = sigmoid(w_g^T [h; x])             # attention gate; g = 0 and h = 0 on an empty store
+    x~     = (1 - g) x + g h                   # fused latent
+    s      = GRU([x~; x - x_prev], s_prev)     # single-layer GRU cell, hidden gru_hidden
+    p      = sigmoid(w_o^T s + b_o)            # GRU readout = progress gate
+    r_prog = sg(p) * r_base                    # gradients blocked
+
+The GRU reads the fused stream together with the latent's step ``x - x_prev`` (zero on an
+episode's first step): steady progress gives a consistent step, oscillation one that flips sign,
+a difference a GRU picks up in a few hundred updates (over ``x~`` alone, with truncated gradients,
+it did not learn in that budget).
+
+**The progress gate is the GRU readout ``p``**, not the attention gate ``g``: ``p`` is the one
+trained on a progress target (below), so it can learn to fall on oscillating / repeated-failure
+histories; ``g`` only decides how much history enters ``x~`` and is returned as ``gate``. Both
+are returned detached, so no gradient reaches the policy or the memory through ``r_prog``.
+
+Write-back and insertion (no_grad, after the readout, in this order):
+
+* write-back of ``x~`` to the selected items only: ``m_i <- (1 - beta a~_i) m_i + beta a~_i x~``
+  for ``i in S`` (``beta = write_rate``); their selection counts ``c_i`` grow by 1.
+* insertion of ``x`` (the projected latent, not ``x~``) every step with timestamp ``t``: into the
+  first empty slot while there is one, else it **replaces** (no averaging) the valid item of lowest
+  utility ``U_i = w_u * usage_i + w_r * recency_i - w_d * redundancy_i`` with
+  ``usage_i = c_i / (age_i + 1)`` (selection frequency, in [0, 1]),
+  ``recency_i = exp(-age_i / L)`` (in (0, 1]) and
+  ``redundancy_i = max_{j != i} cos(m_i, m_j)`` (in [-1, 1]; a duplicate scores 1), ties broken by
+  the lowest slot. Redundant, stale, unused items leave first.
+
+Because attention runs before insertion, the store (and ``mask``) holds 0 items on an episode's
+first step, then ``min(t, K)`` selected items at step ``t``: a policy consuming ``context`` must
+accept an all-False mask on the first step.
+
+Training target (:meth:`LongHorizonMemory.learn`): the readout logit of the last :meth:`step`
+predicts whether the *next* stage reward is positive, ``y = 1[r_stage(t+1) > 0]``, with binary
+cross-entropy; Adam (own optimizer, ``lr``) over all memory parameters (projection, ``Wq``,
+``Wk``, ``Wv``, ``w_g``, GRU, readout), stepped once per window of ``bptt_steps`` steps with the
+window's mean loss back-propagated through its GRU states (truncated BPTT); the stored items
+enter each step as constants. Steady progress (next r_stage > 0) pushes
+``p`` towards 1; oscillation (r_stage alternating sign) towards 0.5 and repeated failure (r_stage
+<= 0) towards 0, so ``r_prog`` is suppressed exactly where progress signals are spurious.
+Call order per env step: ``step`` -> env step -> ``learn(r_stage_next)`` -> ``reset(done)``;
+envs reset between ``step`` and ``learn`` are left out of the loss.
+
+Determinism: weights are initialized from a local ``torch.Generator(seed)`` (the global torch RNG
+is untouched) and nothing else is random. :meth:`LongHorizonMemory.state_dict` holds the weights,
+the stores, the GRU states and the optimizer, so a restored instance reproduces the next step.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import numbers
+from dataclasses import asdict, dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from evovla_sb3.errors import EvoVLAError, InvalidConfigError
+
+__all__ = ["LongHorizonMemory", "MemoryConfig", "MemoryInputError", "sinusoidal_encoding"]
+
+
+class MemoryInputError(EvoVLAError, ValueError):
+    """A latent, reward or mask of the wrong shape, or holding NaN or infinite values."""
+
+
+@dataclass
+class MemoryConfig:
+    """LHM hyperparameters (paper Table 7 where it gives them); validated on construction.
+
+    Attributes:
+        length: store capacity ``L`` per env, int >= 1 (paper: 16).
+        dim: item / latent size ``d``, int >= 2 (paper: 128).
+        top_k: selected items ``K``, int in [1, length] (default 4).
+        input_dim: size of the env-side latent fed to :meth:`LongHorizonMemory.step` (e.g. the
+            scorer's image embedding, 512 for CLIP ViT-B/16), int >= 1; projected to ``dim``.
+        lr: Adam learning rate of the memory's own optimizer, finite > 0 (default 1e-3).
+        gru_hidden: GRU hidden width, int >= 1 (paper: 128).
+        write_rate: write-back strength ``beta`` in [0, 1] (0 disables write-back).
+        w_usage: eviction weight of selection frequency, finite >= 0 (used items stay).
+        w_recency: eviction weight of recency ``exp(-age / L)``, finite >= 0 (new items stay).
+        w_redundancy: eviction weight of redundancy (max cosine to the other items), finite >= 0
+            (duplicates leave).
+        bptt_steps: truncated-BPTT window of :meth:`LongHorizonMemory.learn`, int >= 1: the
+            losses of this many steps are summed and back-propagated through the GRU states
+            together, then one Adam step runs and the state graph is cut (1 = one-step gradients).
+    """
+
+    length: int = 16
+    dim: int = 128
+    top_k: int = 4
+    input_dim: int = 512
+    lr: float = 1e-3
+    gru_hidden: int = 128
+    write_rate: float = 1.0
+    w_usage: float = 1.0
+    w_recency: float = 1.0
+    w_redundancy: float = 1.0
+    bptt_steps: int = 8
+
+    def __post_init__(self) -> None:
+        def bad(name: str, rule: str) -> InvalidConfigError:
+            v = getattr(self, name)
+            return InvalidConfigError(f"MemoryConfig.{name}={v!r}: must be {rule}")
+
+        for name, low in (
+            ("length", 1),
+            ("dim", 2),
+            ("input_dim", 1),
+            ("gru_hidden", 1),
+            ("bptt_steps", 1),
+        ):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < low:
+                raise bad(name, f"an int >= {low}")
+        v = self.top_k
+        if isinstance(v, bool) or not isinstance(v, numbers.Integral) or not 1 <= v <= self.length:
+            raise bad("top_k", f"an int in [1, length={self.length}]")
+        v = self.lr
+        if isinstance(v, bool) or not isinstance(v, numbers.Real) or not 0 < v < math.inf:
+            raise bad("lr", "a finite number > 0")
+        v = self.write_rate
+        if isinstance(v, bool) or not isinstance(v, numbers.Real) or not 0 <= v <= 1:
+            raise bad("write_rate", "a number in [0, 1]")
+        for name in ("w_usage", "w_recency", "w_redundancy"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, numbers.Real) or not 0 <= v < math.inf:
+                raise bad(name, "a finite number >= 0")
+
+
+def sinusoidal_encoding(age: torch.Tensor, dim: int, max_period: float = 10000.0) -> torch.Tensor:
+    """Transformer sinusoidal encoding of ``age`` (any shape) -> ``age.shape + (dim,)``.
+
+    ``PE[2j] = sin(age / max_period^(2j/dim))``, ``PE[2j+1] = cos(...)``; components in [-1, 1].
+    """
+    half = (dim + 1) // 2
+    freqs = torch.exp(
+        -math.log(max_period) * torch.arange(half, dtype=torch.float32, device=age.device) * 2 / dim
+    )
+    ang = age.to(torch.float32).unsqueeze(-1) * freqs
+    pe = torch.stack([torch.sin(ang), torch.cos(ang)], dim=-1).flatten(-2)
+    return pe[..., :dim]
+
+
+class LongHorizonMemory(nn.Module):
+    """Per-env memory store with Top-K attention, gated fusion, GRU progress gate (module doc).
+
+    Args:
+        n_envs: number of environments (rows of every batched input).
+        config: :class:`MemoryConfig` (defaults when None).
+        seed: seeds the weight init (local generator; module doc, "Determinism").
+        device: torch device of weights and stores.
+    """
+
+    def __init__(
+        self, n_envs: int, config: MemoryConfig | None = None, seed: int = 0, device="cpu"
+    ):
+        super().__init__()
+        self.config = config if config is not None else MemoryConfig()
+        if not isinstance(self.config, MemoryConfig):
+            raise InvalidConfigError(f"config={config!r} must be a MemoryConfig or None")
+        if isinstance(n_envs, bool) or not isinstance(n_envs, numbers.Integral) or n_envs < 1:
+            raise InvalidConfigError(f"n_envs={n_envs!r}: must be an int >= 1")
+        cfg = self.config
+        self.n_envs = int(n_envs)
+        d, h = cfg.dim, cfg.gru_hidden
+        self.proj = nn.Linear(cfg.input_dim, d)
+        self.w_q = nn.Linear(d, d, bias=False)
+        self.w_k = nn.Linear(d, d, bias=False)
+        self.w_v = nn.Linear(d, d, bias=False)
+        self.w_g = nn.Linear(2 * d, 1, bias=False)
+        self.gru = nn.GRUCell(2 * d, h)
+        self.readout = nn.Linear(h, 1)
+        gen = torch.Generator().manual_seed(int(seed))
+        with torch.no_grad():  # nn defaults (uniform +-1/sqrt(fan_in)), drawn from ``gen``
+            for mod in (self.proj, self.w_q, self.w_k, self.w_v, self.w_g, self.readout):
+                bound = 1.0 / math.sqrt(mod.in_features)
+                for p in mod.parameters():
+                    p.copy_(torch.rand(p.shape, generator=gen) * 2 * bound - bound)
+            bound = 1.0 / math.sqrt(h)
+            for p in self.gru.parameters():
+                p.copy_(torch.rand(p.shape, generator=gen) * 2 * bound - bound)
+        n, L = self.n_envs, cfg.length
+        self.register_buffer("items", torch.zeros(n, L, d))
+        self.register_buffer("valid", torch.zeros(n, L, dtype=torch.bool))
+        self.register_buffer("timestamps", torch.zeros(n, L, dtype=torch.long))
+        self.register_buffer("uses", torch.zeros(n, L))
+        self.register_buffer("t", torch.zeros(n, dtype=torch.long))
+        self.register_buffer("gru_state", torch.zeros(n, h))
+        self.register_buffer("prev_x", torch.zeros(n, d))
+        self.to(device)
+        self.optimizer = torch.optim.Adam(self.parameters(), lr=cfg.lr)
+        self._pending: torch.Tensor | None = None  # readout logits of the last step (with graph)
+        self._pending_ok: torch.Tensor | None = None  # envs not reset since that step
+        self._state_graph: torch.Tensor | None = None  # GRU state with graph since the last cut
+        self._graph_steps = 0  # steps since the last cut
+        self._losses: list[torch.Tensor] = []  # un-stepped losses of this BPTT window
+
+    # ------------------------------------------------------------------ inputs
+    def _tensor(self, name: str, x, shape: tuple[int, ...]) -> torch.Tensor:
+        dev = self.items.device
+        t = x.detach() if isinstance(x, torch.Tensor) else torch.as_tensor(x)
+        t = t.to(device=dev, dtype=torch.float32)
+        if tuple(t.shape) != shape:
+            raise MemoryInputError(f"{name} has shape {tuple(t.shape)}; expected {shape}")
+        if not torch.all(torch.isfinite(t)):
+            raise MemoryInputError(f"{name} holds NaN or infinite values; all must be finite")
+        return t
+
+    def _mask(self, mask) -> torch.Tensor:
+        if mask is None:
+            return torch.ones(self.n_envs, dtype=torch.bool, device=self.items.device)
+        m = mask.detach() if isinstance(mask, torch.Tensor) else torch.as_tensor(mask)
+        if tuple(m.shape) != (self.n_envs,) or m.dtype != torch.bool:
+            raise MemoryInputError(
+                f"mask has shape {tuple(m.shape)} and dtype {m.dtype}; expected ({self.n_envs},) "
+                "bool"
+            )
+        return m.to(self.items.device)
+
+    # ------------------------------------------------------------------ pieces
+    def utility(self) -> torch.Tensor:
+        """Eviction utility ``U`` of every slot, ``(n, L)``; +inf on empty slots (module doc)."""
+        cfg = self.config
+        age = (self.t.unsqueeze(1) - self.timestamps).to(torch.float32)
+        usage = self.uses / (age + 1.0)
+        recency = torch.exp(-age / cfg.length)
+        unit = F.normalize(self.items, dim=-1)
+        cos = unit @ unit.transpose(1, 2)
+        other = self.valid.unsqueeze(1) & self.valid.unsqueeze(2)
+        other &= ~torch.eye(cfg.length, dtype=torch.bool, device=cos.device)
+        redundancy = cos.masked_fill(~other, -1.0).amax(dim=-1)
+        u = cfg.w_usage * usage + cfg.w_recency * recency - cfg.w_redundancy * redundancy
+        return u.masked_fill(~self.valid, math.inf)
+
+    def _insert(self, x: torch.Tensor) -> torch.Tensor:
+        """Insert ``x`` (n, d) per env (empty slot first, else lowest utility); return the slots."""
+        L = self.config.length
+        slot_ids = torch.arange(L, device=x.device)
+        first_empty = torch.where(~self.valid, slot_ids, L).amin(dim=1)
+        evict = self.utility().argmin(dim=1)
+        slot = torch.where(first_empty < L, first_empty, evict)
+        rows = torch.arange(self.n_envs, device=x.device)
+        self.items[rows, slot] = x
+        self.valid[rows, slot] = True
+        self.timestamps[rows, slot] = self.t
+        self.uses[rows, slot] = 0.0
+        return slot
+
+    # ------------------------------------------------------------------ API
+    def step(self, latent, r_base) -> dict:
+        """One memory step for every env; see the module doc for every quantity.
+
+        Args:
+            latent: ``(n_envs, input_dim)`` env-side latents.
+            r_base: ``(n_envs,)`` base progress reward (e.g. POE's ``r_base``).
+
+        Returns:
+            dict of detached tensors: ``context`` ``(n, K, d)`` the selected stored items (zeros
+            where not valid), ``mask`` ``(n, K)`` bool, ``indices`` ``(n, K)`` their slots (-1
+            where not valid), ``weights`` ``(n, K)`` the renormalized ``a~`` (0 where not valid),
+            ``gate`` ``(n,)`` the attention gate ``g``, ``progress_gate`` ``(n,)`` the GRU
+            readout ``p``, ``r_prog`` ``(n,)`` = ``progress_gate * r_base``, ``fused`` ``(n, d)``
+            and ``slot`` ``(n,)`` where ``x`` was inserted.
+        """
+        cfg = self.config
+        n, d, K = self.n_envs, cfg.dim, cfg.top_k
+        lat = self._tensor("latent", latent, (n, cfg.input_dim))
+        rb = self._tensor("r_base", r_base, (n,))
+
+        x = F.layer_norm(self.proj(lat), (d,))
+        mem = self.items.clone()  # constants for this step's graph (the buffers change below)
+        valid = self.valid.clone()
+        age = self.t.unsqueeze(1) - self.timestamps
+        q = self.w_q(x)
+        k = self.w_k(mem + sinusoidal_encoding(age, d))
+        v = self.w_v(mem)
+        scores = torch.einsum("nd,nld->nl", q, k) / math.sqrt(d)
+        scores = scores.masked_fill(~valid, -math.inf)
+        any_valid = valid.any(dim=1)
+        a = torch.softmax(scores.masked_fill(~any_valid.unsqueeze(1), 0.0), dim=1)
+        a = a.masked_fill(~valid, 0.0)
+        # valid items first (a > 0 there); a stable sort breaks the ties among the zeros of
+        # invalid slots by index, where topk's order is unspecified (it made runs differ)
+        idx = torch.sort(a.detach(), dim=1, descending=True, stable=True).indices[:, :K]
+        sel_mask = torch.gather(valid, 1, idx)
+        a_sel = torch.gather(a, 1, idx) * sel_mask
+        w = a_sel / a_sel.sum(dim=1, keepdim=True).clamp_min(1e-12)
+        v_sel = torch.gather(v, 1, idx.unsqueeze(-1).expand(n, K, d))
+        h = torch.einsum("nk,nkd->nd", w, v_sel)
+        g = torch.sigmoid(self.w_g(torch.cat([h, x], dim=-1))).squeeze(-1) * any_valid
+        fused = (1 - g).unsqueeze(-1) * x + g.unsqueeze(-1) * h
+        if self._state_graph is None or self._graph_steps >= cfg.bptt_steps:
+            self._state_graph, self._graph_steps, self._losses = None, 0, []
+            prev = self.gru_state.clone()
+        else:
+            prev = self._state_graph
+        first = (self.t == 0).unsqueeze(1)
+        delta = torch.where(first, torch.zeros_like(x), x - self.prev_x.clone())
+        state = self.gru(torch.cat([fused, delta], dim=-1), prev)
+        self._state_graph = state if torch.is_grad_enabled() else None
+        self._graph_steps += 1
+        logit = self.readout(state).squeeze(-1)
+        p = torch.sigmoid(logit).detach()
+        self._pending = logit
+        self._pending_ok = torch.ones(n, dtype=torch.bool, device=logit.device)
+
+        with torch.no_grad():
+            rows = torch.arange(n, device=x.device).unsqueeze(1).expand(n, K)
+            beta = cfg.write_rate * w.detach() * sel_mask
+            old = self.items[rows, idx]
+            self.items[rows, idx] = torch.where(
+                sel_mask.unsqueeze(-1),
+                (1 - beta).unsqueeze(-1) * old + beta.unsqueeze(-1) * fused.detach().unsqueeze(1),
+                old,
+            )
+            self.uses[rows, idx] += sel_mask.to(self.uses.dtype)
+            slot = self._insert(x.detach())
+            self.gru_state.copy_(state.detach())
+            self.prev_x.copy_(x.detach())
+            self.t += 1
+        context = torch.gather(mem, 1, idx.unsqueeze(-1).expand(n, K, d)) * sel_mask.unsqueeze(-1)
+        return {
+            "context": context,
+            "mask": sel_mask,
+            "indices": torch.where(sel_mask, idx, torch.full_like(idx, -1)),
+            "weights": w.detach(),
+            "gate": g.detach(),
+            "progress_gate": p,
+            "r_prog": p * rb,
+            "fused": fused.detach(),
+            "slot": slot,
+        }
+
+    def learn(self, r_stage_next) -> float:
+        """BCE of the last step's readout logit against ``1[r_stage_next > 0]``; its value.
+
+        The loss joins the current truncated-BPTT window; once the window holds ``bptt_steps``
+        steps, their mean is back-propagated (through the GRU states of the window), one Adam
+        step runs and the GRU state graph is cut. Envs reset since the last :meth:`step` are
+        left out; NaN (and nothing stored) when there is no pending step or every env was reset.
+        Consumes the pending step.
+        """
+        y = self._tensor("r_stage_next", r_stage_next, (self.n_envs,))
+        if self._pending is None or not bool(self._pending_ok.any()):
+            self._pending = self._pending_ok = None
+            return math.nan
+        ok = self._pending_ok
+        loss = F.binary_cross_entropy_with_logits(self._pending[ok], (y[ok] > 0).to(y.dtype))
+        self._pending = self._pending_ok = None
+        self._losses.append(loss)
+        if self._graph_steps >= self.config.bptt_steps:
+            self.optimizer.zero_grad(set_to_none=True)
+            torch.stack(self._losses).mean().backward()
+            self.optimizer.step()
+            self._state_graph, self._graph_steps, self._losses = None, 0, []
+        return float(loss.detach())
+
+    def reset(self, mask=None) -> None:
+        """Clear the stores, timestamps, counts, step counters and GRU states of envs in ``mask``.
+
+        ``mask``: ``(n_envs,)`` bool, or None for every env.
+        """
+        m = self._mask(mask)
+        with torch.no_grad():
+            self.items[m] = 0.0
+            self.valid[m] = False
+            self.timestamps[m] = 0
+            self.uses[m] = 0.0
+            self.t[m] = 0
+            self.gru_state[m] = 0.0
+            self.prev_x[m] = 0.0
+        if self._pending_ok is not None:
+            self._pending_ok = self._pending_ok & ~m
+        if self._state_graph is not None:  # out of place: the window's graph stays intact
+            self._state_graph = self._state_graph * (~m).unsqueeze(1).to(self._state_graph.dtype)
+
+    def state_dict(self, *args, **kwargs) -> dict:  # noqa: D102 - documented below
+        """Config, weights and buffers (stores, GRU states) and the optimizer.
+
+        The pending step and the open truncated-BPTT window of :meth:`learn` (graphs) are not
+        saved: a restored instance starts a new window. Checkpoint right after the ``learn`` that
+        closes a window (every ``bptt_steps`` steps) to continue bit-identically; elsewhere the
+        next step is still identical, the later optimizer steps fall at other times.
+        Holds only tensors, numbers, strings and dicts (``torch.load(weights_only=True)`` works).
+        """
+        return {
+            "config": asdict(self.config),
+            "n_envs": self.n_envs,
+            "module": copy.deepcopy(super().state_dict(*args, **kwargs)),
+            "optimizer": copy.deepcopy(self.optimizer.state_dict()),
+        }
+
+    def load_state_dict(self, state: dict, strict: bool = True, assign: bool = False):
+        """Restore :meth:`state_dict` output; config and ``n_envs`` must match this instance's."""
+        if state.get("config") != asdict(self.config) or state.get("n_envs") != self.n_envs:
+            raise InvalidConfigError(
+                f"checkpoint LHM config {state.get('config')} with n_envs={state.get('n_envs')} "
+                f"differs from this instance's {asdict(self.config)} with n_envs={self.n_envs}: "
+                "build LongHorizonMemory(state['n_envs'], MemoryConfig(**state['config']))"
+            )
+        result = super().load_state_dict(state["module"], strict=strict, assign=assign)
+        self.optimizer.load_state_dict(copy.deepcopy(state["optimizer"]))
+        self._pending = self._pending_ok = None
+        self._state_graph, self._graph_steps, self._losses = None, 0, []
+        return result
