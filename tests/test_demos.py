@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -179,6 +180,18 @@ def test_different_request_on_same_folder_raises(reference, change):
     with pytest.raises(DemosError, match="different collection"):
         collect_demos(TASK, episodes, reference, console=Console(quiet=True), **kwargs)
     assert _snapshot(reference) == before
+
+
+def test_folder_from_another_envs_version_is_not_reused(reference, tmp_path):
+    stale = tmp_path / "stale"
+    shutil.copytree(reference, stale)
+    manifest = json.loads((stale / "manifest.json").read_text())
+    manifest["envs_version"] = "0123456789ab"  # as if collected by other simulator code
+    (stale / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(DemosError, match="another version of the simulator"):
+        collect_demos(
+            TASK, EPISODES, stale, seed=SEED, image_size=SIZE, console=Console(quiet=True)
+        )
 
 
 def test_missing_and_foreign_folders_raise(tmp_path):

@@ -32,6 +32,7 @@ from evovla_sb3.data.demos import (
     DemosError,
     Manifest,
     dataset_id,
+    envs_fingerprint,
 )
 from evovla_sb3.envs import env_id, make_env
 from evovla_sb3.envs.expert import Pacing, ScriptedExpert
@@ -204,7 +205,9 @@ def collect_demos(
     if episodes < 1:
         raise DemosError(f"episodes={episodes} must be at least 1")
     root = Path(out)
-    request = Manifest(task, episodes, seed, pacing, image_size, dataset_id(task, pacing))
+    request = Manifest(
+        task, episodes, seed, pacing, image_size, dataset_id(task, pacing), envs_fingerprint()
+    )
     existing = Manifest.read(root) if root.exists() else None
     if existing is not None and existing.request() != request.request():
         diff = {
@@ -212,9 +215,15 @@ def collect_demos(
             for k, v in existing.request().items()
             if request.request()[k] != v
         }
+        hint = (
+            " (envs_version differs: the folder was collected by another version of the "
+            "simulator, tasks or experts)"
+            if "envs_version" in diff
+            else ""
+        )
         raise DemosError(
             f"{root} already holds a different collection (field: (there, asked)) "
-            f"{diff}; choose another --out or delete the folder"
+            f"{diff}{hint}; choose another --out or delete the folder"
         )
     console = console or Console(stderr=True)
     if existing is not None and existing.complete:

@@ -20,6 +20,7 @@ changes nothing that discovery, calibration, BC or training produce.
 
 from __future__ import annotations
 
+import hashlib
 import json
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass
@@ -50,6 +51,8 @@ class Manifest:
     pacing: str
     image_size: int
     dataset_id: str
+    #: fingerprint of the simulator code that produced the episodes (:func:`envs_fingerprint`)
+    envs_version: str = ""
     complete: bool = False
 
     def request(self) -> dict:
@@ -74,6 +77,22 @@ class Manifest:
             raise DemosError(
                 f"{path} is not a valid manifest ({err}); delete the folder and collect again"
             ) from err
+
+
+def envs_fingerprint() -> str:
+    """Short hash of the ``evovla_sb3.envs`` sources (tasks, experts, controller, scene).
+
+    Demonstrations are a pure function of the request *and* of this code: a folder collected
+    by another version must not be silently resumed or reused.
+    """
+    import evovla_sb3.envs as envs
+
+    digest = hashlib.sha256()
+    root = Path(envs.__file__).parent
+    for path in sorted(root.rglob("*.py")):
+        digest.update(path.relative_to(root).as_posix().encode())
+        digest.update(path.read_bytes())
+    return digest.hexdigest()[:12]
 
 
 def dataset_id(task: str, pacing: str) -> str:
