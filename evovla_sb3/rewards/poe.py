@@ -78,7 +78,23 @@ def _mlp(n_in: int, n_out: int, width: int, generator: torch.Generator | None) -
     return layers
 
 
-class ForwardModel(nn.Module):
+class _WorldModel(nn.Module):
+    """Shared constructor of the two world models: an MLP over pose (and action) vectors."""
+
+    def __init__(
+        self,
+        n_in: int,
+        n_out: int,
+        width: int,
+        delta_scale: float,
+        generator: torch.Generator | None,
+    ):
+        super().__init__()
+        self.delta_scale = float(delta_scale)
+        self.net = _mlp(n_in, n_out, width, generator)
+
+
+class ForwardModel(_WorldModel):
     """``f(z_t, a_t) = z_t + delta_scale * mlp([z_t, a_t])``: 13 -> width -> width -> 6."""
 
     def __init__(
@@ -89,9 +105,7 @@ class ForwardModel(nn.Module):
         a_dim: int = A_DIM,
         generator: torch.Generator | None = None,
     ):
-        super().__init__()
-        self.delta_scale = float(delta_scale)
-        self.net = _mlp(z_dim + a_dim, z_dim, width, generator)
+        super().__init__(z_dim + a_dim, z_dim, width, delta_scale, generator)
         with torch.no_grad():  # untrained prediction: no change
             self.net[-1].weight.zero_()
             self.net[-1].bias.zero_()
@@ -105,7 +119,7 @@ class ForwardModel(nn.Module):
         return z + self.delta_scale * self.delta(z, a)
 
 
-class InverseModel(nn.Module):
+class InverseModel(_WorldModel):
     """``g(z_t, z_{t+1}) -> a_t``: 12 -> width -> width -> 7 (input re-expressed, see module)."""
 
     def __init__(
@@ -116,9 +130,7 @@ class InverseModel(nn.Module):
         a_dim: int = A_DIM,
         generator: torch.Generator | None = None,
     ):
-        super().__init__()
-        self.delta_scale = float(delta_scale)
-        self.net = _mlp(2 * z_dim, a_dim, width, generator)
+        super().__init__(2 * z_dim, a_dim, width, delta_scale, generator)
 
     def forward(self, z: torch.Tensor, z_next: torch.Tensor) -> torch.Tensor:
         """Predicted action ``(n, 7)``."""
