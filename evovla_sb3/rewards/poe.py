@@ -155,6 +155,8 @@ class POEConfig:
         normalize_reward: divide ``r_cur`` by the running RMS of the raw errors (module doc).
         target_scale: typical size of the normalized ``r_cur`` (times ``eta``), > 0.
         norm_eps: floor added to the running RMS, > 0.
+        action_dim: size of the env's action vector, int >= 1 (7 on our tasks, robosuite's
+            OSC_POSE arms and gymnasium's Pusher).
     """
 
     lr: float = 1e-3
@@ -170,6 +172,7 @@ class POEConfig:
     normalize_reward: bool = True
     target_scale: float = 0.1
     norm_eps: float = 1e-12
+    action_dim: int = A_DIM
 
     def __post_init__(self) -> None:
         def bad(name: str, rule: str) -> InvalidConfigError:
@@ -183,7 +186,7 @@ class POEConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | float) or not (0 <= v < math.inf):
                 raise bad(name, "a finite number >= 0")
-        for name, low in (("width", 1), ("replay_size", 1), ("batch_size", 1)):
+        for name, low in (("width", 1), ("replay_size", 1), ("batch_size", 1), ("action_dim", 1)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < low:
                 raise bad(name, f"an int >= {low}")
@@ -213,8 +216,13 @@ class PoseCuriosity:
         cfg = self.config
         self.device = torch.device(device)
         gen = torch.Generator().manual_seed(int(seed))
-        self.forward_model = ForwardModel(cfg.width, cfg.delta_scale, generator=gen).to(self.device)
-        self.inverse_model = InverseModel(cfg.width, cfg.delta_scale, generator=gen).to(self.device)
+        a_dim = cfg.action_dim
+        self.forward_model = ForwardModel(
+            cfg.width, cfg.delta_scale, a_dim=a_dim, generator=gen
+        ).to(self.device)
+        self.inverse_model = InverseModel(
+            cfg.width, cfg.delta_scale, a_dim=a_dim, generator=gen
+        ).to(self.device)
         self.optimizer = torch.optim.Adam(
             list(self.forward_model.parameters()) + list(self.inverse_model.parameters()),
             lr=cfg.lr,
@@ -222,7 +230,7 @@ class PoseCuriosity:
         self.rng = np.random.default_rng(int(seed))
         n = cfg.replay_size
         self._z = np.zeros((n, Z_DIM), np.float32)
-        self._a = np.zeros((n, A_DIM), np.float32)
+        self._a = np.zeros((n, a_dim), np.float32)
         self._z_next = np.zeros((n, Z_DIM), np.float32)
         self._ptr = 0
         self._size = 0
@@ -302,7 +310,7 @@ class PoseCuriosity:
         cfg = self.config
         z = self._check("z_t", z_t, Z_DIM, None)
         n = len(z)
-        a = self._check("a_t", a_t, A_DIM, n)
+        a = self._check("a_t", a_t, cfg.action_dim, n)
         zn = self._check("z_next", z_next, Z_DIM, n)
 
         with torch.no_grad():

@@ -1,0 +1,312 @@
+"""The combined EvoVLA reward for a batch of envs: configuration, combination, orchestration.
+
+Paper eq. 1 (DESIGN section 5)::
+
+    reward_intrinsic = r_stage + r_cur + r_prog            # unweighted, what V_i learns
+    reward           = r_e + rho * reward_intrinsic        # for single-critic baselines
+
+:class:`ShapingConfig` gathers every term's config and the paper's ablation switches;
+:class:`EvoVLAShaping` runs the three terms of :mod:`evovla_sb3.rewards.terms` for ``n`` envs in
+the one order both the VecEnv wrapper and the gymnasium wrapper stack follow:
+
+1. SAR scores the frames the step produced (one scorer call for the batch) -> ``r_stage``,
+   the new ``kappa`` and the image embeddings;
+2. POE scores the transition ``z_t -> z_{t+1}`` of each env's *previously* active stage's
+   target -> ``r_cur``, ``r_base``; then records ``z`` for the (possibly new) active target;
+3. LHM trains on this ``r_stage`` (the target of its last prediction), steps on the
+   embeddings with ``r_base`` -> ``r_prog`` and the context tokens;
+4. :func:`combine`.
+
+Ablations (paper Table 3): ``no_hard_negatives`` (SAR rival is ``s-`` only; train the evaluator
+with ``evovla calibrate --no-hard-negatives`` for the full ablation), ``no_smoothing`` (no EMA),
+``no_memory`` (no LHM: ``r_prog = 0``, no context tokens), ``no_poe`` (no world models:
+``r_cur = r_base = 0``, so ``r_prog = 0`` too).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import numbers
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from evovla_sb3.errors import InvalidConfigError
+from evovla_sb3.rewards.memory import MemoryConfig
+from evovla_sb3.rewards.poe import POEConfig
+from evovla_sb3.rewards.sar import SARConfig
+from evovla_sb3.rewards.terms import CuriosityTerm, ProgressTerm, StageTerm, relative_pose_batch
+
+__all__ = ["ABLATIONS", "TERM_KEYS", "EvoVLAShaping", "ShapingConfig", "combine"]
+
+# info keys written by the shaping (DESIGN section 10), in the order they are reported
+TERM_KEYS = (
+    "reward_extrinsic",
+    "reward_stage",
+    "reward_curiosity",
+    "reward_progress_base",
+    "reward_progress",
+    "reward_intrinsic",
+)
+ABLATIONS = ("no_hard_negatives", "no_smoothing", "no_memory", "no_poe")
+
+# A pose reader: env index and target object -> ((ee_pos, ee_quat), (obj_pos, obj_quat), yaw
+# symmetry), or None when the provider cannot see that env's state (no POE for it this step).
+PoseReader = Callable[[int, "str | None"], "tuple | None"]
+
+
+def combine(r_e, r_stage, r_cur, r_prog, rho: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(r_e + rho * intrinsic, intrinsic)`` with ``intrinsic = r_stage + r_cur + r_prog``.
+
+    >>> shaped, intrinsic = combine(1.0, 0.05, 0.1, 0.02, rho=0.6)
+    >>> round(float(intrinsic), 6), round(float(shaped), 6)  # 0.17; 1 + 0.6 * 0.17
+    (0.17, 1.102)
+    """
+    intrinsic = np.asarray(r_stage, np.float64) + np.asarray(r_cur) + np.asarray(r_prog)
+    return np.asarray(r_e, np.float64) + rho * intrinsic, intrinsic
+
+
+@dataclass
+class ShapingConfig:
+    """Everything that configures the EvoVLA reward; validated on construction.
+
+    Attributes:
+        rho: weight of the intrinsic reward in ``r_e + rho * intrinsic``, finite >= 0
+            (paper: 0.6). ``rho`` is applied once: DualValuePPO applies it in the advantage.
+        sar: :class:`SARConfig` (tau, alpha, gating window/threshold, theta, smoothing, hard
+            negatives).
+        poe: :class:`POEConfig`, or None for the no-POE ablation.
+        memory: :class:`MemoryConfig`, or None for the no-memory ablation. Its ``input_dim`` is
+            set to the scorer's embedding size when the shaping is built.
+        seed: seeds the world models and the memory, int >= 0.
+        device: torch device of the world models and memory (the scorer has its own).
+    """
+
+    rho: float = 0.6
+    sar: SARConfig = field(default_factory=SARConfig)
+    poe: POEConfig | None = field(default_factory=POEConfig)
+    memory: MemoryConfig | None = field(default_factory=MemoryConfig)
+    seed: int = 0
+    device: str = "cpu"
+
+    def __post_init__(self) -> None:
+        rho = self.rho
+        if isinstance(rho, bool) or not isinstance(rho, numbers.Real) or not 0 <= rho < math.inf:
+            raise InvalidConfigError(f"ShapingConfig.rho={rho!r}: must be finite >= 0 (paper 0.6)")
+        for name, cls in (("sar", SARConfig), ("poe", POEConfig), ("memory", MemoryConfig)):
+            value = getattr(self, name)
+            if value is None and name != "sar":
+                continue
+            if not isinstance(value, cls):
+                raise InvalidConfigError(
+                    f"ShapingConfig.{name} must be a {cls.__name__}"
+                    f"{'' if name == 'sar' else ' or None'}, got {type(value).__name__}"
+                )
+        if isinstance(self.seed, bool) or not isinstance(self.seed, numbers.Integral):
+            raise InvalidConfigError(f"ShapingConfig.seed={self.seed!r}: must be an int")
+
+    @classmethod
+    def ablation(cls, *names: str, **overrides) -> ShapingConfig:
+        """The default config with the named ablations applied (see :data:`ABLATIONS`).
+
+        >>> ShapingConfig.ablation("no_memory", "no_smoothing").memory is None
+        True
+        """
+        unknown = [n for n in names if n not in ABLATIONS]
+        if unknown:
+            raise InvalidConfigError(
+                f"unknown ablation(s) {unknown}; choose from {', '.join(ABLATIONS)}"
+            )
+        cfg = cls(**overrides)
+        sar = cfg.sar
+        if "no_hard_negatives" in names:
+            sar = dataclasses.replace(sar, use_hard_negatives=False)
+        if "no_smoothing" in names:
+            sar = dataclasses.replace(sar, smoothing=False)
+        cfg.sar = sar
+        if "no_memory" in names:
+            cfg.memory = None
+        if "no_poe" in names:
+            cfg.poe = None
+        return cfg
+
+    def to_dict(self) -> dict:
+        """Plain-JSON form (for checkpoint bundles); :meth:`from_dict` inverts it."""
+        return {
+            "rho": float(self.rho),
+            "sar": dataclasses.asdict(self.sar),
+            "poe": None if self.poe is None else dataclasses.asdict(self.poe),
+            "memory": None if self.memory is None else dataclasses.asdict(self.memory),
+            "seed": int(self.seed),
+            "device": str(self.device),
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict) -> ShapingConfig:
+        """Rebuild from :meth:`to_dict` output; unknown keys raise :class:`InvalidConfigError`."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise InvalidConfigError(
+                f"unknown shaping config key(s) {unknown}; valid keys: {sorted(known)}"
+            )
+
+        def sub(name, klass):
+            value = data.get(name, dataclasses.MISSING)
+            if value is dataclasses.MISSING:
+                return klass()
+            if value is None:
+                return None
+            fields = {f.name for f in dataclasses.fields(klass)}
+            bad = sorted(set(value) - fields)
+            if bad:
+                raise InvalidConfigError(
+                    f"unknown {name} config key(s) {bad}; valid keys: {sorted(fields)}"
+                )
+            return klass(**value)
+
+        kwargs = {k: data[k] for k in ("rho", "seed", "device") if k in data}
+        return cls(
+            sar=sub("sar", SARConfig) or SARConfig(),
+            poe=sub("poe", POEConfig),
+            memory=sub("memory", MemoryConfig),
+            **kwargs,
+        )
+
+
+class EvoVLAShaping:
+    """All three terms for ``n`` envs, stepped in the documented order (module doc).
+
+    Args:
+        scorer: frozen :class:`~evovla_sb3.rewards.scorer.ImageTextScorer`.
+        dictionary: stage dictionary the scorer scores against.
+        n_envs: number of envs, int >= 1.
+        config: :class:`ShapingConfig` (defaults when None).
+        instruction: task instruction; its text embedding is the ``instruction`` observation
+            (default: the dictionary's ``task_description``).
+    """
+
+    def __init__(
+        self,
+        scorer,
+        dictionary,
+        n_envs: int,
+        config: ShapingConfig | None = None,
+        instruction: str | None = None,
+    ) -> None:
+        self.config = config if config is not None else ShapingConfig()
+        if not isinstance(self.config, ShapingConfig):
+            raise InvalidConfigError(f"config must be a ShapingConfig, got {type(config)}")
+        cfg = self.config
+        self.n_envs = int(n_envs)
+        self.scorer = scorer
+        self.stage = StageTerm(scorer, dictionary, self.n_envs, cfg.sar)
+        self.curiosity = (
+            None
+            if cfg.poe is None
+            else CuriosityTerm(self.n_envs, cfg.poe, seed=cfg.seed, device=cfg.device)
+        )
+        self.progress = None
+        if cfg.memory is not None:
+            mem = dataclasses.replace(cfg.memory, input_dim=int(scorer.embed_dim))
+            self.progress = ProgressTerm(self.n_envs, mem, seed=cfg.seed, device=cfg.device)
+        text = instruction if instruction is not None else dictionary.task_description
+        self.instruction = scorer.encode_texts([text])[0]
+
+    # ------------------------------------------------------------------ poses
+    def _z(self, rows: Sequence[int], targets: Sequence, read: PoseReader):
+        """Relative poses of ``rows`` for ``targets``; rows whose reader returns None -> invalid."""
+        z = np.zeros((self.n_envs, 6))
+        ok = np.zeros(self.n_envs, dtype=bool)
+        ee_p, ee_q, ob_p, ob_q, sym, idx = [], [], [], [], [], []
+        for i, target in zip(rows, targets, strict=True):
+            got = read(int(i), target)
+            if got is None:
+                continue
+            (p, q), (op, oq), s = got
+            ee_p.append(p), ee_q.append(q), ob_p.append(op), ob_q.append(oq), sym.append(s)
+            idx.append(int(i))
+        if idx:
+            z[idx] = relative_pose_batch(ee_p, ee_q, ob_p, ob_q, sym)
+            ok[idx] = True
+        return z, ok
+
+    def observe_reset(self, mask: np.ndarray, read: PoseReader | None) -> None:
+        """Episode starts of envs in ``mask``: clear their state, record their first pose."""
+        mask = np.asarray(mask, dtype=bool)
+        self.stage.reset(mask)
+        if self.progress is not None:
+            self.progress.reset(mask)
+        if self.curiosity is not None:
+            self.curiosity.reset(mask)
+            if read is not None:
+                rows = np.flatnonzero(mask)
+                z, ok = self._z(rows, [self.stage.target(i) for i in rows], read)
+                self.curiosity.observe(z, ok)
+
+    # ------------------------------------------------------------------ step
+    def step(self, images, actions, rewards, read_next: PoseReader | None) -> dict:
+        """One env step of every env: terms, combined reward and the policy's extra inputs.
+
+        Args:
+            images: ``(n, V, H, W, 3)`` uint8 frames of the observation each env's step produced
+                (its terminal observation where the episode ended).
+            actions: ``(n, action_dim)`` actions taken.
+            rewards: ``(n,)`` extrinsic rewards.
+            read_next: pose reader for the same observations (None without POE).
+
+        Returns:
+            dict of ``(n,)`` arrays keyed by :data:`TERM_KEYS`, ``reward`` (combined), plus
+            ``stage`` (kappa after the step), ``stage_score`` (u of the stage scored),
+            ``stage_advanced``, ``progress_gate``, ``memory`` ``(n, K, d)`` and
+            ``memory_mask`` ``(n, K)`` (absent without memory), and ``poe`` losses (floats).
+        """
+        n = self.n_envs
+        target_before = [self.stage.target(i) for i in range(n)]
+        sar = self.stage.step(images)
+        out = {
+            "reward_extrinsic": np.asarray(rewards, np.float64).reshape(n),
+            "reward_stage": sar["r_stage"],
+            "stage": sar["kappa"],
+            "stage_score": sar["u_kappa"],
+            "stage_scored": sar["kappa_scored"],
+            "stage_advanced": sar["advanced"],
+        }
+        r_cur = r_base = np.zeros(n)
+        out["loss_forward"] = out["loss_forward_bar"] = math.nan
+        if self.curiosity is not None and read_next is not None:
+            z_next, ok = self._z(range(n), target_before, read_next)
+            poe = self.curiosity.step(actions, z_next, ok)
+            r_cur, r_base = poe["r_cur"], poe["r_base"]
+            out["loss_forward"], out["loss_forward_bar"] = (
+                poe["loss_forward"],
+                poe["loss_forward_bar"],
+            )
+            # the next transition starts here, measured on the target of the stage now active
+            moved = sar["advanced"] & ok
+            if moved.any():
+                rows = np.flatnonzero(moved)
+                z_new, ok_new = self._z(rows, [self.stage.target(i) for i in rows], read_next)
+                z_next[moved] = z_new[moved]
+            self.curiosity.observe(z_next, ok)
+            self.curiosity.has_prev &= ok
+        r_prog = np.zeros(n)
+        out["progress_gate"] = np.full(n, np.nan)
+        if self.progress is not None:
+            mem = self.progress.step(sar["embedding"], r_base, sar["r_stage"])
+            r_prog = mem["r_prog"]
+            out["progress_gate"] = mem["progress_gate"]
+            out["memory"], out["memory_mask"] = mem["context"], mem["mask"]
+        shaped, intrinsic = combine(
+            out["reward_extrinsic"], sar["r_stage"], r_cur, r_prog, self.config.rho
+        )
+        out.update(
+            reward_curiosity=np.asarray(r_cur, np.float64),
+            reward_progress_base=np.asarray(r_base, np.float64),
+            reward_progress=r_prog,
+            reward_intrinsic=intrinsic,
+            reward=shaped,
+        )
+        return out
