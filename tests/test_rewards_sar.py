@@ -224,8 +224,12 @@ def test_expert_like_staircase_advances_through_every_stage():
         u = np.array([[0.95 if t >= 30 * k + 11 else 0.05 for k in range(K)]])
         if tracker.step(u)["advanced"][0]:
             fired.append(t)
-    assert fired == [14, 44, 74]  # the last stage (3) stays active
-    assert tracker.kappa[0] == K - 1
+    # the last stage (3) stays active; its completion is reported once, as `finished`
+    assert fired == [14, 44, 74, 104]
+    assert tracker.kappa[0] == K - 1 and tracker.finished[0]
+    assert not tracker.step(np.full((1, K), 0.95))["advanced"][0]  # only once
+    tracker.reset()
+    assert not tracker.finished[0]
 
 
 def test_window_restarts_after_advance():
@@ -239,10 +243,12 @@ def test_window_restarts_after_advance():
     assert tracker.window_sum()[0] == pytest.approx(0.0)
 
 
-def test_single_stage_never_advances():
+def test_single_stage_finishes_once_and_kappa_stays():
+    # the warm-up passes a constant 0.99 at step 8 (window sum 0.99 * (1 - 0.95**8) = 0.336)
     tracker = StageTracker(1, 1)
     outs = _run(tracker, [[[0.99]]] * 50)
-    assert not any(o["advanced"][0] for o in outs) and tracker.kappa[0] == 0
+    fired = [t for t, o in enumerate(outs, start=1) if o["advanced"][0]]
+    assert fired == [8] and tracker.kappa[0] == 0 and tracker.finished[0]
 
 
 # ----------------------------------------------------------------------------- reset, errors

@@ -41,8 +41,10 @@ during that warm-up (at step 9), but once the EMA has settled an oscillating sco
 advances, and neither does a constant low one. The warm-up is kept on purpose: a stage already
 satisfied at reset must still be passable, and only progress (not a steady level) can pass it.
 
-The last stage: ``kappa`` is capped at ``K - 1`` and the gate is not evaluated there (the paper's
-``min(kappa + 1, K)`` would leave no active stage to score). Task success comes from the
+The last stage: ``kappa`` is capped at ``K - 1`` (the paper's ``min(kappa + 1, K)`` would leave
+no active stage to score). The gate still runs there: when it fires, ``finished`` is set for the
+env (reported once as ``advanced``), so the last stage's completion is visible to evaluation,
+while ``kappa`` and ``r_stage`` keep following stage ``K - 1``. Task success comes from the
 extrinsic reward, not from passing the last stage.
 """
 
@@ -240,6 +242,8 @@ class StageTracker:
         self.hist = np.zeros((self.n_envs, m + 1), dtype=np.float64)
         # Number of r_stage values in the current stage's window (0..window).
         self.count = np.zeros(self.n_envs, dtype=np.int64)
+        # True once the gate has passed the last stage (kappa stays at K - 1).
+        self.finished = np.zeros(self.n_envs, dtype=bool)
 
     # ------------------------------------------------------------------ validation helpers
     def _check_scores(self, u: Any) -> np.ndarray:
@@ -288,7 +292,8 @@ class StageTracker:
             ``u_kappa``: the raw score of that stage, ``u[i, kappa_scored[i]]`` (for HR).
             ``kappa_scored``: the stage active at t, before any advance.
             ``kappa``: the active stage after this step (the ``stage`` observation).
-            ``advanced``: True where the gate fired at this step (then kappa = kappa_scored + 1).
+            ``advanced``: True where the gate fired at this step (then kappa = kappa_scored + 1,
+            or, on the last stage, ``finished`` became True).
         """
         u = self._check_scores(u)
         cfg = self.config
@@ -313,13 +318,16 @@ class StageTracker:
             (self.count >= cfg.window)
             & (window_sum > cfg.gate_threshold)
             & (u_kappa > cfg.theta)
-            & (k < self.num_stages - 1)
+            & ~self.finished
         )
-        if np.any(advanced):
-            self.kappa[advanced] += 1
+        last = k == self.num_stages - 1
+        self.finished |= advanced & last
+        moved = advanced & ~last
+        if np.any(moved):
+            self.kappa[moved] += 1
             # Restart the window: the new stage's next window is measured from u_bar now.
-            self.hist[advanced] = self.u_bar[rows[advanced], self.kappa[advanced]][:, None]
-            self.count[advanced] = 0
+            self.hist[moved] = self.u_bar[rows[moved], self.kappa[moved]][:, None]
+            self.count[moved] = 0
 
         return {
             "r_stage": r_stage,
@@ -336,6 +344,7 @@ class StageTracker:
         self.u_bar[mask] = 0.0
         self.hist[mask] = 0.0
         self.count[mask] = 0
+        self.finished[mask] = False
 
     def window_sum(self) -> np.ndarray:
         """Current window sum of r_stage per env, ``u_bar_kappa(t) - u_bar_kappa(t - count)``."""
@@ -350,6 +359,7 @@ class StageTracker:
             "u_bar": self.u_bar.copy(),
             "hist": self.hist.copy(),
             "count": self.count.copy(),
+            "finished": self.finished.copy(),
         }
 
     def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
@@ -395,3 +405,9 @@ class StageTracker:
         self.u_bar = arrays["u_bar"].astype(np.float64).copy()
         self.hist = arrays["hist"].astype(np.float64).copy()
         self.count = count.copy()
+        finished = np.asarray(state.get("finished", np.zeros(self.n_envs, dtype=bool)))
+        if finished.shape != (self.n_envs,):
+            raise ScoreShapeError(
+                f"tracker state 'finished' has shape {finished.shape}, expected ({self.n_envs},)"
+            )
+        self.finished = finished.astype(bool).copy()
