@@ -203,7 +203,7 @@ class LongHorizonMemory(nn.Module):
         self.register_buffer("gru_state", torch.zeros(n, h))
         self.register_buffer("prev_x", torch.zeros(n, d))
         self.to(device)
-        self.optimizer = torch.optim.Adam(self.parameters(), lr=cfg.lr)
+        self.optimizer = torch.optim.Adam(self.parameters(), lr=cfg.lr, fused=True)
         self._pending: torch.Tensor | None = None  # readout logits of the last step (with graph)
         self._pending_ok: torch.Tensor | None = None  # envs not reset since that step
         self._state_graph: torch.Tensor | None = None  # GRU state with graph since the last cut

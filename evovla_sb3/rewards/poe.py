@@ -226,6 +226,9 @@ class PoseCuriosity:
         self.optimizer = torch.optim.Adam(
             list(self.forward_model.parameters()) + list(self.inverse_model.parameters()),
             lr=cfg.lr,
+            # one fused kernel for all parameters: the per-tensor Python loop of the default
+            # implementation was a third of the shaping time at 8 envs (bench/shaping_overhead)
+            fused=True,
         )
         self.rng = np.random.default_rng(int(seed))
         n = cfg.replay_size
