@@ -9,6 +9,10 @@ import os
 # Offscreen rendering without a display: EGL works on CPUs (Mesa) and GPUs alike. Must be set
 # before mujoco is first imported; a user's own MUJOCO_GL wins.
 os.environ.setdefault("MUJOCO_GL", "egl")
+# The reward models run many tiny torch ops between env steps; OpenMP's default active waiting
+# makes each one spin for the other core, which the renderer and the simulator also need
+# (measured: 25x slower POE updates on a loaded 2-core machine). Read when torch first loads.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 from evovla_sb3.envs import TASKS, make_env, register_envs  # noqa: E402
 
