@@ -182,17 +182,15 @@ def test_gate_needs_high_raw_score():
 
 
 def test_constant_high_score_passes_warmup_stages_then_stalls():
-    # u = 0.9 for every stage from t=1: u_bar(t) = 0.9 * (1 - 0.95^t) for all stages.
-    # stage 0, t=8:  0.9 * (1 - 0.95^8) = 0.9 * 0.336580 = 0.302922 > 0.15 -> advance at t=8
-    #   (a window needs 8 steps: at t=4 the sum 0.9 * 0.185494 = 0.167 would already pass)
-    # stage 1, t=16: 0.9 * (0.95^8 - 0.95^16) = 0.9 * 0.663420 * 0.336580 = 0.200965 -> advance
-    # stage 2, t=24: 0.9 * (0.95^16 - 0.95^24) = 0.9 * 0.440127 * 0.336580 = 0.133324 < 0.15,
-    #   and the sliding sum only falls after that -> stuck at stage 2 for ever.
-    tracker = StageTracker(1, 4)
-    outs = _run(tracker, [[[0.9] * 4]] * 300)
+    # u = 0.9 for every stage from t=1: u_bar(t) = 0.9 * (1 - 0.95^t) for all stages, so the
+    # window sum of any stage at t >= 8 is 0.9 * 0.95^(t-8) * (1 - 0.95^8) = 0.302922 * 0.95^(t-8)
+    # > 0.15 while 0.95^(t-8) > 0.49518, i.e. t - 8 <= 13: one stage per step for t = 8..21,
+    # then never again (the full-window rule keeps t < 8 out: at t=4 the sum 0.167 would pass).
+    tracker = StageTracker(1, 20)
+    outs = _run(tracker, [[[0.9] * 20]] * 300)
     fired = [t + 1 for t, o in enumerate(outs) if o["advanced"][0]]
-    assert fired == [8, 16]
-    assert tracker.kappa[0] == 2
+    assert fired == list(range(8, 22))
+    assert tracker.kappa[0] == 14
 
 
 def test_constant_low_and_settled_oscillating_scores_never_advance():
@@ -232,14 +230,32 @@ def test_expert_like_staircase_advances_through_every_stage():
     assert not tracker.finished[0]
 
 
-def test_window_restarts_after_advance():
-    # alpha = 1, window 2: stage 1's score is 0.9 all along. Stage 0 passes at t=2
-    # (sum 0.9 - 0 > 0.15, u 0.9). Stage 1's window restarts at u_bar_1(2) = 0.9, so its sum
-    # stays 0 and it does not pass at t=3 or t=4 although it is high.
+def test_a_stage_completed_while_waiting_passes_right_after_its_predecessor():
+    # alpha = 1 (u_bar = u), window 2. Stage 0 scores 0.9 from t=1, stage 1 from t=2.
+    # t=2: stage 0's sum u(2) - u(0) = 0.9 > 0.15, u = 0.9 -> advance (full window at t=2).
+    # t=3: stage 1's own history: u_1(3) - u_1(1) = 0.9 - 0 -> advance at once (catch-up), where
+    # a window restarted at the advance would have seen no rise and stalled.
+    tracker = StageTracker(1, 3, SARConfig(alpha=1.0, window=2))
+    outs = _run(tracker, [[[0.9, 0.0, 0.0]], [[0.9, 0.9, 0.0]], [[0.9, 0.9, 0.0]]])
+    assert [bool(o["advanced"][0]) for o in outs] == [False, True, True]
+    assert outs[2]["kappa_scored"][0] == 1 and tracker.kappa[0] == 2
+    # window 3, stage 1 high from t=3: stage 0 passes at t=3; min_dwell = 1 passes stage 1 at
+    # t=4 (u_1(4) - u_1(1) = 0.9), min_dwell = 2 one step later (t=5: u_1(5) - u_1(2) = 0.9)
+    rows = [[[0.9, 0.0, 0.0]]] * 2 + [[[0.9, 0.9, 0.0]]] * 3
+    for dwell, expected in (
+        (1, [False, False, True, True, False]),
+        (2, [False, False, True, False, True]),
+    ):
+        tracker = StageTracker(1, 3, SARConfig(alpha=1.0, window=3, min_dwell=dwell))
+        assert [bool(o["advanced"][0]) for o in _run(tracker, rows)] == expected
+
+
+def test_a_level_score_without_a_rise_does_not_pass():
+    # alpha = 1, window 2: stage 1 at 0.9 from the start never rises inside a window once the
+    # window is full, so after stage 0 passes at t=2 it stays (sum 0.9 - 0.9 = 0).
     tracker = StageTracker(1, 3, SARConfig(alpha=1.0, window=2))
     outs = _run(tracker, [[[0.9, 0.9, 0.0]]] * 4)
     assert [bool(o["advanced"][0]) for o in outs] == [False, True, False, False]
-    assert outs[2]["r_stage"][0] == pytest.approx(0.0)  # stage 1: 0.9 - 0.9
     assert tracker.window_sum()[0] == pytest.approx(0.0)
 
 

@@ -21,25 +21,33 @@ Following DESIGN section 5, the gate uses the window *sum*, which telescopes::
 
     G_i(t) = sum_{j=t-m+1..t} r_stage(j) = u_bar_kappa(t) - u_bar_kappa(t-m)
 
-and env ``i`` advances (``kappa += 1``) at step ``t`` when all of these hold:
+with ``u_bar_kappa(t - m)`` read from the history of stage kappa's *own* EMA (every stage's EMA is
+updated at every step, active or not; before step ``m`` of an episode it is the initial 0). Env
+``i`` advances (``kappa += 1``) at step ``t`` when all of these hold:
 
-1. the current stage has been active for at least ``m`` scored steps (the window is full; a
-   partial window would let a single jump pass a stage, which the window exists to prevent);
-2. ``G_i(t) > gate_threshold`` (sustained progress of the smoothed score, 0.15 by default);
-3. ``u_kappa(t) > theta`` (the raw score is high *now*, 0.7 by default, the HR threshold), so
+1. the episode has run at least ``m`` scored steps (a full window: a partial one would let a
+   single jump at the start pass a stage);
+2. the current stage has been active for at least ``min_dwell`` steps (default 1: at most one
+   advance per step);
+3. ``G_i(t) > gate_threshold`` (sustained rise of the stage's smoothed score, 0.15 by default);
+4. ``u_kappa(t) > theta`` (the raw score is high *now*, 0.7 by default, the HR threshold), so
    progress that has stalled below the "completed" level does not pass a stage.
 
-On an advance the window restarts for the new stage: its next ``m`` steps are measured from the
-new stage's ``u_bar`` at the advance step. The EMA of *every* stage is updated at every step, so
-the first r_stage of a new stage is still a one-step EMA difference.
+Why the stage's own history and not a window restarted at the advance: a stage's score is high
+from its completion until the next stage completes (what its text describes is left behind
+then). A window restarted at each advance makes every stage wait ``m`` steps, so on stages
+shorter than ``m`` the tracker falls behind, and once it is a whole stage behind, the stage it
+waits on is no longer visible and it stalls for good. With the stage's own history the tracker
+passes a stage ~4 steps (alpha = 0.05) after its score rises, and catches up when it has lagged.
 
 Consequences worth knowing (asserted in the tests): a constant high score from the start looks
-like progress while the EMA warms up from 0, so with alpha = 0.05 and u = 0.9 everywhere the gate
-passes stage 0 at step 8 and stage 1 at step 16 (window sums 0.303 and 0.201) and then stalls for
-ever (0.133 and falling). Scores oscillating 0.95 / 0.05 from the very start also pass stage 0
-during that warm-up (at step 9), but once the EMA has settled an oscillating score never
-advances, and neither does a constant low one. The warm-up is kept on purpose: a stage already
-satisfied at reset must still be passable, and only progress (not a steady level) can pass it.
+like progress while the EMA warms up from 0: with alpha = 0.05 and u = 0.9 for every stage, the
+gate passes one stage per step from step 8 (window sum 0.303) to step 21 (0.156) and then never
+again (the sum falls as 0.303 * 0.95^(t-8)). A scorer that rates every stage high is degenerate
+(its Hallucination Rate shows it); real evaluators rate one stage at a time. Scores oscillating
+0.95 / 0.05 from the start also pass stages during the warm-up, but once the EMA has settled an
+oscillating score never advances, and neither does a constant low one. The warm-up is kept on
+purpose: a stage already satisfied at reset must still be passable.
 
 The last stage: ``kappa`` is capped at ``K - 1`` (the paper's ``min(kappa + 1, K)`` would leave
 no active stage to score). The gate still runs there: when it fires, ``finished`` is set for the
@@ -143,6 +151,8 @@ class SARConfig:
             Default 0.05.
         window: gating window ``m`` in steps, an int >= 1; the gate compares the smoothed score
             of the active stage with its value ``window`` steps earlier. Default 8.
+        min_dwell: steps a stage must have been active before the gate may pass it, an int in
+            [1, window]. Default 1 (one advance per step at most).
         gate_threshold: the window sum of r_stage (= ``u_bar(t) - u_bar(t - window)``) must
             exceed this to advance, in [0, 1). Default 0.15.
         theta: the active stage's raw score must exceed this at the advance step, in [0, 1);
@@ -156,6 +166,7 @@ class SARConfig:
     tau: float = 0.05
     alpha: float = 0.05
     window: int = 8
+    min_dwell: int = 1
     gate_threshold: float = 0.15
     theta: float = 0.7
     smoothing: bool = True
@@ -184,6 +195,16 @@ class SARConfig:
                 f"SARConfig.window must be an int >= 1, got {self.window!r}; the paper uses 8"
             )
         self.window = int(self.window)
+        if (
+            isinstance(self.min_dwell, bool)
+            or not isinstance(self.min_dwell, numbers.Integral)
+            or not 1 <= self.min_dwell <= self.window
+        ):
+            raise InvalidConfigError(
+                f"SARConfig.min_dwell must be an int in [1, window={self.window}], got "
+                f"{self.min_dwell!r}; the default 1 allows one advance per step"
+            )
+        self.min_dwell = int(self.min_dwell)
         self.gate_threshold = _unit_threshold(
             "SARConfig.gate_threshold", self.gate_threshold, "the default is 0.15 (a window sum)"
         )
@@ -204,8 +225,9 @@ class StageTracker:
     """Batched SAR state: active stage, smoothed scores, gating window and r_stage.
 
     State per env ``i``: ``kappa[i]`` (first stage not yet passed, starts at 0), ``u_bar[i]``
-    (EMA of all K stage scores, starts at 0) and a window of the last ``window + 1`` values of
-    ``u_bar[i, kappa[i]]`` (so the window sum of r_stage is an exact difference).
+    (EMA of all K stage scores, starts at 0), the last ``window + 1`` values of ``u_bar[i]`` (so
+    the window sum of r_stage is an exact difference), the steps scored since the reset and the
+    steps spent in the current stage.
 
     Example:
         >>> import numpy as np
@@ -238,10 +260,12 @@ class StageTracker:
         m = self.config.window
         self.kappa = np.zeros(self.n_envs, dtype=np.int64)
         self.u_bar = np.zeros((self.n_envs, self.num_stages), dtype=np.float64)
-        # hist[:, -1] is u_bar_kappa(t); hist[:, -1 - j] is u_bar_kappa(t - j) for j <= count.
-        self.hist = np.zeros((self.n_envs, m + 1), dtype=np.float64)
-        # Number of r_stage values in the current stage's window (0..window).
+        # hist[:, -1 - j] is u_bar(t - j) of every stage, j = 0..window (0 before the reset).
+        self.hist = np.zeros((self.n_envs, m + 1, self.num_stages), dtype=np.float64)
+        # Steps scored since the reset, capped at window (a full window when == window).
         self.count = np.zeros(self.n_envs, dtype=np.int64)
+        # Steps scored in the current stage, capped at window.
+        self.dwell = np.zeros(self.n_envs, dtype=np.int64)
         # True once the gate has passed the last stage (kappa stays at K - 1).
         self.finished = np.zeros(self.n_envs, dtype=bool)
 
@@ -310,12 +334,14 @@ class StageTracker:
         u_kappa = u[rows, k]
 
         self.hist[:, :-1] = self.hist[:, 1:]
-        self.hist[:, -1] = cur
+        self.hist[:, -1] = self.u_bar
         self.count = np.minimum(self.count + 1, cfg.window)
+        self.dwell = np.minimum(self.dwell + 1, cfg.window)
 
-        window_sum = cur - self.hist[:, 0]
+        window_sum = cur - self.hist[rows, 0, k]
         advanced = (
             (self.count >= cfg.window)
+            & (self.dwell >= cfg.min_dwell)
             & (window_sum > cfg.gate_threshold)
             & (u_kappa > cfg.theta)
             & ~self.finished
@@ -325,9 +351,7 @@ class StageTracker:
         moved = advanced & ~last
         if np.any(moved):
             self.kappa[moved] += 1
-            # Restart the window: the new stage's next window is measured from u_bar now.
-            self.hist[moved] = self.u_bar[rows[moved], self.kappa[moved]][:, None]
-            self.count[moved] = 0
+            self.dwell[moved] = 0
 
         return {
             "r_stage": r_stage,
@@ -344,12 +368,13 @@ class StageTracker:
         self.u_bar[mask] = 0.0
         self.hist[mask] = 0.0
         self.count[mask] = 0
+        self.dwell[mask] = 0
         self.finished[mask] = False
 
     def window_sum(self) -> np.ndarray:
-        """Current window sum of r_stage per env, ``u_bar_kappa(t) - u_bar_kappa(t - count)``."""
-        oldest = self.hist[np.arange(self.n_envs), self.config.window - self.count]
-        return self.u_bar[np.arange(self.n_envs), self.kappa] - oldest
+        """Current window sum of r_stage per env, ``u_bar_kappa(t) - u_bar_kappa(t - window)``."""
+        rows = np.arange(self.n_envs)
+        return self.u_bar[rows, self.kappa] - self.hist[rows, 0, self.kappa]
 
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict[str, np.ndarray]:
@@ -359,6 +384,7 @@ class StageTracker:
             "u_bar": self.u_bar.copy(),
             "hist": self.hist.copy(),
             "count": self.count.copy(),
+            "dwell": self.dwell.copy(),
             "finished": self.finished.copy(),
         }
 
@@ -367,8 +393,9 @@ class StageTracker:
         expected = {
             "kappa": (self.n_envs,),
             "u_bar": (self.n_envs, self.num_stages),
-            "hist": (self.n_envs, self.config.window + 1),
+            "hist": (self.n_envs, self.config.window + 1, self.num_stages),
             "count": (self.n_envs,),
+            "dwell": (self.n_envs,),
         }
         missing = sorted(set(expected) - set(state))
         if missing:
@@ -405,6 +432,7 @@ class StageTracker:
         self.u_bar = arrays["u_bar"].astype(np.float64).copy()
         self.hist = arrays["hist"].astype(np.float64).copy()
         self.count = count.copy()
+        self.dwell = np.clip(arrays["dwell"].astype(np.int64), 0, self.config.window)
         finished = np.asarray(state.get("finished", np.zeros(self.n_envs, dtype=bool)))
         if finished.shape != (self.n_envs,):
             raise ScoreShapeError(

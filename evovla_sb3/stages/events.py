@@ -32,6 +32,7 @@ GRIP_CHANGE = 0.005  # m: an opening change at least this large is a closing/ope
 GRIP_STILL = 0.0005  # m per step: the fingers are at rest below this
 SQUEEZE_FRACTION = 0.85  # of min(closed opening, MAX_SQUEEZE): depth that marks a firm grip
 MAX_SQUEEZE = 0.024  # m
+HELD_TRAVEL = 0.02  # m: a support that moves this far while held was the grasped object
 
 
 @dataclass(frozen=True)
@@ -165,10 +166,25 @@ def detect_events(demo: Demo, object_names: tuple[str, ...]) -> list[Event]:
         return int(np.argmin(np.linalg.norm(objects[step + 1] - tcp[step + 1], axis=1)))
 
     grasps = [step for step, kind, _ in raw if kind == "closed"]
+    releases = [step for step, kind, _ in raw if kind == "opened"]
+
+    def grasped(step: int) -> int:
+        # The nearest object origin is not always the one in the pads: a jujube lying in a cup
+        # is nearer a handle grasp than the cup's origin. When the nearest object rests on
+        # another one and that support travels with the gripper until the release, the
+        # support is what was grasped (a cube picked off a stack leaves its support behind).
+        obj = nearest(step)
+        support = _support_below(objects[step + 1], obj)
+        if support is None:
+            return obj
+        end = next((r for r in releases if r > step), len(tcp) - 2)
+        travel = np.linalg.norm(objects[end + 1, support] - objects[step + 1, support])
+        return support if travel > HELD_TRAVEL else obj
+
     events, holding, held = [], False, None
     for step, kind, span in raw:
         if kind == "squeezed":
-            holding, held = True, nearest(step)
+            holding, held = True, grasped(step)
         elif kind == "opened":
             holding = False
         upcoming = next((g for g in grasps if g >= step), None)
@@ -177,7 +193,7 @@ def detect_events(demo: Demo, object_names: tuple[str, ...]) -> list[Event]:
         elif kind in ("opened",) and held is not None:
             obj = held
         else:
-            obj = nearest(upcoming) if upcoming is not None else held
+            obj = grasped(upcoming) if upcoming is not None else held
         motion, support, short = "", None, False
         if span is not None:
             s, e = span

@@ -1,0 +1,162 @@
+"""``evovla calibrate``: train the compact evaluator for a task's stage dictionary."""
+
+from __future__ import annotations
+
+import json
+import warnings
+from enum import Enum
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from evovla_sb3.envs import TASKS
+from evovla_sb3.errors import EvoVLAError
+
+TaskName = Enum("TaskName", {name: name for name in TASKS}, type=str)
+
+
+class CalibrateInputError(EvoVLAError, ValueError):
+    """Inputs of ``evovla calibrate`` that do not fit together."""
+
+
+def _fail(console: Console, err: Exception) -> typer.Exit:
+    console.print(f"error: {err}", markup=False, highlight=False, soft_wrap=True)
+    return typer.Exit(2)
+
+
+def validate_inputs(task: str, demos: Path, dictionary_file: Path, out: Path):
+    """Check everything calibration needs before any work; returns (manifest, dictionary)."""
+    from evovla_sb3.data.demos import read_manifest
+    from evovla_sb3.stages.dictionary import load_dictionary
+
+    manifest = read_manifest(demos)  # DemosError: missing, not a folder, unfinished
+    if manifest.task != task:
+        raise CalibrateInputError(
+            f"{demos} holds demonstrations of {manifest.task!r}, not {task!r}; pass "
+            f"--task {manifest.task} or another --demos folder"
+        )
+    dictionary = load_dictionary(dictionary_file)  # StageDictionaryError names file and field
+    if dictionary.task_name != task:
+        raise CalibrateInputError(
+            f"{dictionary_file} is a dictionary for {dictionary.task_name!r}, not {task!r}; "
+            f"pass the {task} dictionary (e.g. evovla_sb3/stages/dictionaries/{task}.json)"
+        )
+    if dictionary.events is None:
+        raise CalibrateInputError(
+            f"{dictionary_file} has no 'events' labels, so new demonstrations cannot be "
+            "segmented into its stages; discover it with `evovla stages discover --backend "
+            "offline` or add one event label per stage"
+        )
+    if len(dictionary.events) != dictionary.num_stages:
+        raise CalibrateInputError(
+            f"{dictionary_file} has {dictionary.num_stages} stages but {len(dictionary.events)} "
+            "event labels; give exactly one 'events' entry per stage"
+        )
+    if out.exists() and out.is_dir():
+        raise CalibrateInputError(
+            f"--out {out} is a folder; pass a file path such as {out}/{task}.pt"
+        )
+    return manifest, dictionary
+
+
+def _table(report: dict) -> Table:
+    fig = report["heldout"]
+    table = Table(
+        title=f"evovla calibrate: {report['task']} (held-out demos {report['heldout_demos']})"
+    )
+    table.add_column("figure")
+    table.add_column("value", justify="right")
+    rows = [
+        ("stages (chance 1/K)", f"{report['num_stages']} ({fig['chance']:.3f})"),
+        ("top-1 stage on completion frames", fig.get("top1_completion")),
+        ("segment k: u_k > 0.7", fig.get("own_above")),
+        ("segment k: u_(k+1) > 0.7", fig.get("next_above")),
+        ("other segments: u_k > 0.7", fig.get("other_above")),
+        ("near miss: s_h > s+", fig.get("near_miss_pos_vs_hn")),
+        ("near miss: u_k < 0.5", fig.get("near_miss_below")),
+        ("seconds", report["seconds"]),
+    ]
+    for name, value in rows:
+        table.add_row(
+            name, value if isinstance(value, str) else f"{value:.3f}" if value is not None else "-"
+        )
+    return table
+
+
+def calibrate_command(
+    task: Annotated[TaskName, typer.Option(help="Discoverse-L task.")],
+    demos: Annotated[Path, typer.Option(help="Demonstration folder (`evovla demos collect`).")],
+    dictionary: Annotated[Path, typer.Option(help="Stage dictionary JSON (with event labels).")],
+    out: Annotated[Path, typer.Option(help="Checkpoint file to write (atomically).")],
+    epochs: Annotated[int, typer.Option(min=1, max=1000, help="Training epochs.")] = 12,
+    seed: Annotated[int, typer.Option(min=0, help="Seeds split, init, batches, near misses.")] = 0,
+    hard_negatives: Annotated[
+        bool,
+        typer.Option(
+            "--hard-negatives/--no-hard-negatives",
+            help="--no-hard-negatives: the ablation (no near-miss frames, no hard-negative text).",
+        ),
+    ] = True,
+    json_out: Annotated[
+        bool, typer.Option("--json", help="Print one JSON line with the held-out figures last.")
+    ] = False,
+) -> None:
+    """Train the compact evaluator on DEMOS labelled by DICTIONARY's discovered segmentation.
+
+    Adds near-miss frames from scripted perturbations of the expert (hover, open early, wrong
+    object) as hard negatives, holds out 20% of the demonstrations, and reports on them.
+
+    Exit 0 when the checkpoint is written, 2 on bad input (missing folder or dictionary, task
+    mismatch, dictionary without one event label per stage).
+    """
+    from evovla_sb3.data.demos import DemosError, load_demos
+    from evovla_sb3.rewards.calibration import CalibrationConfig, calibrate
+    from evovla_sb3.stages.dictionary import StageDictionaryError
+
+    console = Console(stderr=True)
+    try:
+        manifest, stage_dict = validate_inputs(task.value, demos, dictionary, out)
+    except (DemosError, StageDictionaryError, CalibrateInputError) as err:
+        raise _fail(console, err) from err
+    config = CalibrationConfig(epochs=epochs, seed=seed, hard_negatives=hard_negatives)
+    columns = (
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+    )
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", category=UserWarning, module=r"minari(\.|$)")
+        loaded = load_demos(demos)
+    with Progress(*columns, console=console) as progress:
+        evaluator, report = calibrate(
+            task.value,
+            loaded,
+            stage_dict,
+            config,
+            image_size=manifest.image_size,
+            progress=progress,
+        )
+    evaluator.metadata["demos_dir"] = str(demos)
+    evaluator.metadata["dataset_id"] = manifest.dataset_id
+    evaluator.save(out)
+    console.print(_table(report))
+    console.print(f"wrote {out}", markup=False, highlight=False)
+    if json_out:
+        result = {
+            "out": str(out),
+            "task": task.value,
+            "num_stages": report["num_stages"],
+            "demos": report["demos"],
+            "heldout_demos": report["heldout_demos"],
+            "hard_negatives": hard_negatives,
+            "epochs": epochs,
+            "seed": seed,
+            "seconds": report["seconds"],
+            **report["heldout"],
+        }
+        typer.echo(json.dumps(result))

@@ -1,0 +1,592 @@
+"""Calibration of the compact evaluator: frames, near misses, the loss, the held-out figures.
+
+Training frames (no ground truth is read anywhere here; deleting a folder's ``eval_only/``
+changes nothing, a test checks it):
+
+* demonstration frames, both cameras, labelled by the **discovered** segmentation with
+  *completion* semantics (:func:`evovla_sb3.stages.pipeline.discovered_ends`): observation ``i``
+  (the frame after action ``i - 1``; 0 is the reset frame) is labelled with the latest stage
+  completed by then, ``k = #{j : ends[j] <= i - 1} - 1``, so stage ``k``'s positive text ("the
+  cube held between the pads", the state its completion leaves) is paired with the frames from
+  its completion until the next stage's completion, and ``k = -1`` (nothing completed yet)
+  before the first. Observation ``i`` is the *completion frame* of stage ``k`` when
+  ``i - 1 == ends[k]``. This is what the tracker needs: ``u_kappa`` rises when the active stage
+  is done, and a high ``u_kappa`` on an unfinished stage is exactly a hallucination (HR);
+* near-miss frames from :mod:`evovla_sb3.envs.perturbations`, each a hard negative of one
+  dictionary stage. The policy names the expert state it perturbs; :func:`state_stage_map` maps
+  expert states to discovered stages by replaying the *unperturbed* expert from the same seed,
+  segmenting that clean rollout with the dictionary (as a demonstration would be) and taking, for
+  each expert state, the discovered segment that overlaps its steps most.
+
+Loss, per batch (``s`` the cosine similarities of the image embeddings with the transformed,
+frozen text embeddings of the dictionary's distinct texts; identical texts are one class):
+
+* demonstration frame with nothing completed (``k = -1``): every stage's margin hinged to
+  ``<= -0.02`` (no cross-entropy);
+* demonstration frame of stage ``k``: cross-entropy at temperature 0.05 over the positives of
+  all stages plus ``k``'s negative and hard negative, target ``k``'s positive; and the SAR margin
+  ``m_j = s+_j - max(s-_j, s_h_j)`` (the margin of ``u_j``, see
+  :func:`evovla_sb3.rewards.sar.stage_scores`) hinged to ``m_k >= 0.08`` (u_k >= 0.83; the
+  figure asks u_k > 0.7, i.e. m_k > 0.042) and ``m_j <= -0.02`` for every stage ``j`` whose triplet
+  differs from ``k``'s (so the tracker's next stage stays low until it is completed);
+* near-miss frame of stage ``k``: cross-entropy over ``k``'s three texts with the hard negative as
+  target, and ``m_k <= -0.05`` (u_k <= 0.27; the figure asks u_k < 0.5).
+
+``hard_negatives=False`` is the paper's ablation: no near-miss frames, no hard-negative text in
+the cross-entropy, and margins ``s+ - s-``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import torch
+from torch.nn import functional as F
+
+from evovla_sb3.data.demos import Demo
+from evovla_sb3.envs import make_env, task_class
+from evovla_sb3.envs.expert import ScriptedExpert
+from evovla_sb3.envs.perturbations import NEAR_MISS_POLICIES
+from evovla_sb3.rewards.compact import CompactConfig, CompactEvaluator, dictionary_fingerprint
+from evovla_sb3.stages.offline import segment
+from evovla_sb3.stages.pipeline import discovered_ends
+
+OWN_MARGIN, OTHER_MARGIN, NEAR_MISS_MARGIN = 0.08, 0.02, 0.05
+U_HIGH, U_LOW = 0.7, 0.5  # the tracker's theta, and the near-miss bound of the figures
+SAR_TAU = 0.05
+NEAR_MISS_SEED_OFFSET = 7_000_000  # near-miss episode seeds start here (+ 1000 * seed)
+
+
+@dataclass
+class CalibrationConfig:
+    """Hyper-parameters of :func:`calibrate`.
+
+    Args:
+        epochs: passes over the training frames (>= 1).
+        batch_size: frames per optimizer step (>= 2).
+        lr: AdamW learning rate (cosine-decayed to 5% over training).
+        weight_decay: AdamW weight decay.
+        seed: seeds the split, the initialization, the batches, the augmentation and the
+            near-miss episodes.
+        hard_negatives: ``False`` for the ablation (see the module docstring).
+        holdout: fraction of demonstrations (and of near-miss episodes) held out, in [0, 1).
+        near_miss_episodes: episodes per perturbation kind (hover, open early, wrong object).
+        near_miss_frames: labelled frames kept per near-miss episode (every other labelled step).
+        margin_weight: weight of the SAR-margin hinges against the cross-entropies.
+        shift: random translation (px, at the evaluator's resolution) of training frames.
+        model: the evaluator's architecture.
+    """
+
+    epochs: int = 12
+    batch_size: int = 128
+    lr: float = 2e-3
+    weight_decay: float = 1e-4
+    seed: int = 0
+    hard_negatives: bool = True
+    holdout: float = 0.2
+    near_miss_episodes: int = 16
+    near_miss_frames: int = 16
+    margin_weight: float = 10.0
+    shift: int = 3
+    model: CompactConfig = field(default_factory=CompactConfig)
+
+
+@dataclass
+class FrameSet:
+    """Frames at the evaluator's resolution with their stage labels.
+
+    ``images`` is uint8 ``(n, 2, S, S, 3)``; ``stage`` the segment (demonstrations) or the stage
+    whose hard negative the frame is (near misses); ``completion`` marks completion frames;
+    ``group`` the demonstration or near-miss episode the frame comes from.
+    """
+
+    images: np.ndarray
+    stage: np.ndarray
+    completion: np.ndarray
+    group: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.stage)
+
+    def subset(self, mask: np.ndarray) -> FrameSet:
+        return FrameSet(
+            self.images[mask], self.stage[mask], self.completion[mask], self.group[mask]
+        )
+
+    @staticmethod
+    def empty(size: int) -> FrameSet:
+        return FrameSet(
+            np.zeros((0, 2, size, size, 3), np.uint8),
+            np.zeros(0, np.int64),
+            np.zeros(0, bool),
+            np.zeros(0, np.int64),
+        )
+
+
+def resize_views(images: np.ndarray, size: int) -> np.ndarray:
+    """Area-resize uint8 ``(n, V, H, W, 3)`` to ``(n, V, size, size, 3)`` (as the tower does)."""
+    arr = np.asarray(images)
+    if arr.shape[2:4] == (size, size):
+        return np.ascontiguousarray(arr)
+    n, v, h, w, _ = arr.shape
+    x = torch.from_numpy(np.ascontiguousarray(arr)).permute(0, 1, 4, 2, 3).reshape(n * v, 3, h, w)
+    x = F.interpolate(x.float(), size=(size, size), mode="area").round().clamp(0, 255)
+    return x.to(torch.uint8).reshape(n, v, 3, size, size).permute(0, 1, 3, 4, 2).numpy()
+
+
+def segment_labels(ends: Sequence[int], num_obs: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per observation ``0..num_obs-1``: the latest stage completed (-1: none yet), and whether
+    it is that stage's completion frame (module docstring)."""
+    ends = np.asarray(ends, dtype=np.int64)
+    actions = np.arange(num_obs) - 1  # observation i follows action i - 1
+    stage = np.searchsorted(ends, actions, side="right") - 1
+    return stage, np.isin(actions, ends)
+
+
+def demo_frames(
+    demos: Sequence[Demo], dictionary, task: str, size: int
+) -> tuple[FrameSet, list[int]]:
+    """Frames of the demonstrations labelled by the discovered segmentation; and the indices of
+    demonstrations the dictionary could not segment (left out)."""
+    ends_all = discovered_ends(dictionary, list(demos), task_class(task).object_names)
+    parts, skipped = [], []
+    for demo, ends in zip(demos, ends_all, strict=True):
+        if ends is None:
+            skipped.append(demo.index)
+            continue
+        obs = demo.observations
+        images = np.stack([obs["image"], obs["wrist_image"]], axis=1)
+        stage, completion = segment_labels(ends, len(images))
+        group = np.full(len(images), demo.index, dtype=np.int64)
+        parts.append(FrameSet(resize_views(images, size), stage, completion, group))
+    if not parts:
+        return FrameSet.empty(size), skipped
+    return _concat(parts), skipped
+
+
+def _concat(parts: list[FrameSet]) -> FrameSet:
+    return FrameSet(
+        *(np.concatenate([getattr(p, f) for p in parts]) for f in FrameSet.__annotations__)
+    )
+
+
+def state_stage_map(task: str, dictionary, seed: int) -> dict[str, int]:
+    """Expert state name -> discovered stage, from a clean expert rollout of episode ``seed``.
+
+    The rollout is segmented with the dictionary exactly as a demonstration is (proprio, object
+    poses, actions; no ground truth); each state maps to the segment overlapping its steps most.
+    Returns ``{}`` if the rollout cannot be segmented.
+    """
+    env = make_env(task, obs_mode="state")
+    try:
+        obs, _ = env.reset(seed=seed)
+        expert = ScriptedExpert(env)
+        keys = {k: [v] for k, v in obs.items()}
+        actions, names = [], []
+        for _ in range(env.unwrapped.max_episode_steps):
+            action = expert.act()
+            names.append(expert.state_name)
+            obs, _, term, trunc, _ = env.step(action)
+            actions.append(action)
+            for k, v in obs.items():
+                keys[k].append(v)
+            if term or trunc:
+                break
+    finally:
+        env.close()
+    n = len(actions)
+    demo = Demo(
+        -1,
+        seed,
+        {k: np.stack(v) for k, v in keys.items()},
+        np.asarray(actions),
+        np.zeros(n),
+        np.zeros(n, bool),
+        np.zeros(n, bool),
+    )
+    ends = (
+        segment(demo, dictionary.events, task_class(task).object_names)
+        if dictionary.events
+        else None
+    )
+    if ends is None:
+        return {}
+    seg = np.minimum(np.searchsorted(np.asarray(ends), np.arange(n), side="left"), len(ends) - 1)
+    out = {}
+    for name in dict.fromkeys(names):
+        steps = seg[np.asarray(names) == name]
+        out[name] = int(np.bincount(steps).argmax())
+    return out
+
+
+def near_miss_frames(
+    task: str,
+    dictionary,
+    episodes: int,
+    frames_per_episode: int,
+    seed: int,
+    image_size: int,
+    size: int,
+    on_episode: Callable[[], None] | None = None,
+) -> FrameSet:
+    """Hard-negative frames from ``episodes`` episodes of each near-miss policy.
+
+    Episode ``e`` of kind ``j`` uses seed ``NEAR_MISS_SEED_OFFSET + 1000 * seed + 3 * e + j``;
+    frames are rendered at ``image_size`` (the demonstrations' size) and resized to ``size``.
+    """
+    parts = []
+    env = make_env(task, obs_mode="state", image_size=image_size)
+    try:
+        for e in range(episodes):
+            for j, policy_cls in enumerate(NEAR_MISS_POLICIES.values()):
+                ep_seed = NEAR_MISS_SEED_OFFSET + 1000 * seed + 3 * e + j
+                mapping = state_stage_map(task, dictionary, ep_seed)
+                obs, _ = env.reset(seed=ep_seed)
+                policy = policy_cls()
+                policy.reset(env, ep_seed)
+                images, stages, seen = [], [], 0
+                for _ in range(env.unwrapped.max_episode_steps):
+                    obs, _, term, trunc, _ = env.step(policy.act(obs))
+                    if trunc or term:
+                        break
+                    label = policy.near_miss
+                    if label is None or label not in mapping:
+                        continue
+                    seen += 1
+                    if seen % 2:  # every other labelled step: more variety per rendered frame
+                        continue
+                    base = env.unwrapped
+                    images.append([base.render_camera("third_person"), base.render_camera("wrist")])
+                    stages.append(mapping[label])
+                    if len(images) >= frames_per_episode:
+                        break
+                if images:
+                    n = len(images)
+                    group = np.full(n, 3 * e + j, dtype=np.int64)
+                    parts.append(
+                        FrameSet(
+                            resize_views(np.asarray(images), size),
+                            np.asarray(stages),
+                            np.zeros(n, bool),
+                            group,
+                        )
+                    )
+                if on_episode is not None:
+                    on_episode()
+    finally:
+        env.close()
+    return _concat(parts) if parts else FrameSet.empty(size)
+
+
+# -- the loss ------------------------------------------------------------------------------------
+@dataclass
+class TextIndex:
+    """The dictionary's distinct texts and, per stage, the index of its three texts among them."""
+
+    texts: list[str]
+    idx: np.ndarray  # (K, 3)
+    same: np.ndarray  # (K, K) bool: identical triplets
+
+    @classmethod
+    def of(cls, dictionary) -> TextIndex:
+        texts = list(dict.fromkeys(t for tr in dictionary.triplets for t in tr.texts()))
+        pos = {t: i for i, t in enumerate(texts)}
+        idx = np.array([[pos[t] for t in tr.texts()] for tr in dictionary.triplets])
+        same = (idx[:, None, :] == idx[None, :, :]).all(-1)
+        return cls(texts, idx, same)
+
+
+def margins(sims: torch.Tensor, idx: torch.Tensor, hard_negatives: bool) -> torch.Tensor:
+    """SAR margins ``(n, K)`` from similarities ``(n, U)`` with the distinct texts."""
+    s = sims[:, idx]  # (n, K, 3)
+    rival = torch.maximum(s[..., 1], s[..., 2]) if hard_negatives else s[..., 1]
+    return s[..., 0] - rival
+
+
+def calibration_loss(
+    emb: torch.Tensor,
+    texts: torch.Tensor,
+    index: TextIndex,
+    stage: torch.Tensor,
+    near_miss: torch.Tensor,
+    hard_negatives: bool = True,
+    margin_weight: float = 10.0,
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """The calibration loss (module docstring) of unit image embeddings ``emb (n, D)``.
+
+    Args:
+        texts: unit text embeddings ``(U, D)`` of ``index.texts``.
+        stage: ``(n,)`` segment (demonstration frames) or hard-negative stage (near misses).
+        near_miss: ``(n,)`` bool, which frames are near misses.
+    """
+    idx = torch.as_tensor(index.idx)
+    sims = emb @ texts.T  # (n, U)
+    logits = sims / SAR_TAU
+    none = (stage < 0) & ~near_miss  # demonstration frames before any completion
+    stage = stage.clamp(min=0)
+    k_idx = idx[stage]  # (n, 3)
+    num_texts = texts.shape[0]
+    rows = torch.arange(len(stage))
+    allowed = torch.zeros(len(stage), num_texts, dtype=torch.bool)
+    pos_frame = ~near_miss
+    allowed[pos_frame] = torch.zeros(num_texts, dtype=torch.bool).index_fill(0, idx[:, 0], True)
+    allowed[rows, k_idx[:, 0]] = True
+    allowed[rows, k_idx[:, 1]] = True
+    if hard_negatives:
+        allowed[rows, k_idx[:, 2]] = True
+    target = torch.where(near_miss, k_idx[:, 2], k_idx[:, 0])
+    ce = F.cross_entropy(logits.masked_fill(~allowed, -1e4), target, reduction="none")
+    m = margins(sims, idx, hard_negatives)
+    m_own = m[rows, stage]
+    other = ~torch.as_tensor(index.same)[stage]  # (n, K): stages with a different triplet
+    hinge_other = (F.relu(m + OTHER_MARGIN) * other).sum(1) / other.sum(1).clamp(min=1)
+    # the next stage once more on its own: the tracker scores it right after an advance
+    nxt = (stage + 1).clamp(max=m.shape[1] - 1)
+    has_next = (stage + 1 < m.shape[1]) & other[rows, nxt]
+    hinge_other = hinge_other + F.relu(m[rows, nxt] + OTHER_MARGIN) * has_next
+    hinge = torch.where(
+        near_miss, F.relu(m_own + NEAR_MISS_MARGIN), F.relu(OWN_MARGIN - m_own) + hinge_other
+    )
+    # nothing completed yet: every stage low, stage 0 (the tracker's first) once more
+    hinge_none = F.relu(m + OTHER_MARGIN).mean(1) + F.relu(m[:, 0] + OTHER_MARGIN)
+    hinge = torch.where(none, hinge_none, hinge)
+    ce = ce * ~none
+    loss = (ce + margin_weight * hinge).mean()
+    return loss, {"ce": float(ce.detach().mean()), "hinge": float(hinge.detach().mean())}
+
+
+def _augment(x: torch.Tensor, shift: int, gen: torch.Generator) -> torch.Tensor:
+    """Random translation by up to ``shift`` px per frame and view (edge pixels repeated)."""
+    if shift <= 0:
+        return x
+    n, v, c, h, w = x.shape
+    flat = F.pad(x.reshape(n * v, c, h, w), (shift,) * 4, mode="replicate")
+    off = torch.randint(0, 2 * shift + 1, (n * v, 2), generator=gen)
+    out = torch.stack([flat[i, :, a : a + h, b : b + w] for i, (a, b) in enumerate(off.tolist())])
+    return out.reshape(n, v, c, h, w)
+
+
+def train_evaluator(
+    evaluator: CompactEvaluator,
+    dictionary,
+    train: FrameSet,
+    near_miss: FrameSet,
+    config: CalibrationConfig,
+    on_step: Callable[[int, float], None] | None = None,
+) -> list[float]:
+    """Train ``evaluator.tower`` in place; returns the mean loss of each epoch."""
+    index = TextIndex.of(dictionary)
+    texts = torch.from_numpy(evaluator.encode_texts(index.texts))
+    if not config.hard_negatives:
+        near_miss = near_miss.subset(np.zeros(len(near_miss), bool))
+    images = np.concatenate([train.images, near_miss.images])
+    stage = torch.from_numpy(np.concatenate([train.stage, near_miss.stage]).astype(np.int64))
+    is_nm = torch.from_numpy(np.r_[np.zeros(len(train), bool), np.ones(len(near_miss), bool)])
+    gen = torch.Generator().manual_seed(config.seed)
+    tower = evaluator.tower.train()
+    opt = torch.optim.AdamW(tower.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    n = len(stage)
+    steps_per_epoch = max(1, math.ceil(n / config.batch_size))
+    total = config.epochs * steps_per_epoch
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(s, total) / total))
+    )
+    history = []
+    for _ in range(config.epochs):
+        order = torch.randperm(n, generator=gen)
+        losses = []
+        for b in range(steps_per_epoch):
+            batch = order[b * config.batch_size : (b + 1) * config.batch_size]
+            x = tower.preprocess(torch.from_numpy(images[batch.numpy()]))
+            x = _augment(x, config.shift, gen)
+            emb = F.normalize(tower.forward_preprocessed(x), dim=-1)
+            loss, _ = calibration_loss(
+                emb,
+                texts,
+                index,
+                stage[batch],
+                is_nm[batch],
+                config.hard_negatives,
+                config.margin_weight,
+            )
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            sched.step()
+            losses.append(float(loss.detach()))
+            if on_step is not None:
+                on_step(1, losses[-1])
+        history.append(float(np.mean(losses)))
+    tower.eval()
+    return history
+
+
+# -- figures -------------------------------------------------------------------------------------
+def frame_scores(evaluator: CompactEvaluator, dictionary, frames: FrameSet, hard_negatives=True):
+    """Similarities ``(n, K, 3)`` and stage scores ``u (n, K)`` of a frame set (batched)."""
+    from evovla_sb3.rewards.sar import stage_scores
+
+    sims = [
+        evaluator.similarities(frames.images[i : i + 256], dictionary)[0]
+        for i in range(0, len(frames), 256)
+    ]
+    sims = np.concatenate(sims) if sims else np.zeros((0, dictionary.num_stages, 3))
+    return sims, stage_scores(sims, SAR_TAU, use_hard_negatives=hard_negatives)
+
+
+def heldout_figures(
+    evaluator: CompactEvaluator,
+    dictionary,
+    frames: FrameSet,
+    near_miss: FrameSet,
+    hard_negatives: bool = True,
+) -> dict[str, float]:
+    """The evaluator's held-out figures (all fractions in [0, 1]; NaN where there are no frames).
+
+    * ``top1_completion``: on completion frames (the first frame after a stage's completion),
+      ``argmax_k u_k`` names the frame's stage (a stage with an identical triplet counts as the
+      same); ``chance`` is ``1 / K``;
+    * ``top1_completed``: the same over every frame after the first completion (labelled with
+      its latest completed stage);
+    * ``own_above``: frames whose latest completed stage is ``k`` with ``u_k > 0.7``;
+    * ``next_above``: those frames with ``u_{k+1} > 0.7`` (the tracker's next stage);
+    * ``none_above``: (frame, stage) pairs of frames before any completion with ``u_j > 0.7``;
+    * ``other_above``: (frame, stage) pairs, stage ``j`` not the frame's label (nor one with an
+      identical triplet), with ``u_j > 0.7``;
+    * ``near_miss_pos_vs_hn``: near-miss frames with ``s_h_k > s+_k`` (hard negative wins);
+    * ``near_miss_below``: near-miss frames with ``u_k < 0.5``.
+    """
+    index = TextIndex.of(dictionary)
+    K = dictionary.num_stages
+    out: dict[str, float] = {"chance": 1.0 / K, "frames": int(len(frames))}
+    nan = float("nan")
+    if len(frames):
+        sims, u = frame_scores(evaluator, dictionary, frames, hard_negatives)
+        done = frames.stage >= 0  # frames before the first completion: "none" below
+        out["none_above"] = float((u[~done] > U_HIGH).mean()) if (~done).any() else nan
+        sims, u, k = sims[done], u[done], frames.stage[done]
+        rows = np.arange(len(k))
+        comp = frames.completion[done]
+        pred = u[comp].argmax(1)
+        out["top1_completion"] = float(index.same[pred, k[comp]].mean()) if comp.any() else nan
+        # every frame after a completion shows its latest completed stage: top-1 over all of them
+        out["top1_completed"] = float(index.same[u.argmax(1), k].mean())
+        out["own_above"] = float((u[rows, k] > U_HIGH).mean())
+        has_next = k + 1 < K
+        nxt = np.minimum(k + 1, K - 1)
+        out["next_above"] = float((u[rows, nxt] > U_HIGH)[has_next & ~index.same[k, nxt]].mean())
+        other = ~index.same[k]
+        out["other_above"] = float(((u > U_HIGH) & other).sum() / max(other.sum(), 1))
+    out["near_miss_frames"] = int(len(near_miss))
+    if len(near_miss):
+        sims, u = frame_scores(evaluator, dictionary, near_miss, hard_negatives)
+        rows, k = np.arange(len(near_miss)), near_miss.stage
+        out["near_miss_pos_vs_hn"] = float((sims[rows, k, 2] > sims[rows, k, 0]).mean())
+        out["near_miss_below"] = float((u[rows, k] < U_LOW).mean())
+    return out
+
+
+# -- the whole calibration -------------------------------------------------------------------
+def split_groups(groups: Sequence[int], holdout: float, seed: int) -> set[int]:
+    """The held-out groups: ``round(holdout * n)`` of them (at least 1 when n >= 2 and
+    ``holdout > 0``), drawn with ``default_rng(seed)``."""
+    groups = sorted(set(int(g) for g in groups))
+    n_hold = round(holdout * len(groups))
+    if holdout > 0 and len(groups) >= 2:
+        n_hold = min(max(1, n_hold), len(groups) - 1)
+    rng = np.random.default_rng(seed)
+    return set(rng.permutation(groups)[:n_hold].tolist()) if n_hold else set()
+
+
+def calibrate(
+    task: str,
+    demos: Sequence[Demo],
+    dictionary,
+    config: CalibrationConfig | None = None,
+    image_size: int = 128,
+    progress=None,
+) -> tuple[CompactEvaluator, dict]:
+    """Train a compact evaluator for ``task`` and ``dictionary`` from training-view ``demos``.
+
+    Args:
+        task: CLI task name.
+        demos: :func:`evovla_sb3.data.demos.load_demos` output (no ground truth).
+        dictionary: the stage dictionary the evaluator will score (its texts are stored).
+        config: hyper-parameters; defaults if ``None``.
+        image_size: side of the demonstrations' images (near misses are rendered at it).
+        progress: optional ``rich.progress.Progress`` to report to (stderr).
+
+    Returns the evaluator and a report: held-out figures, split, counts, loss history, seconds.
+    """
+    config = config or CalibrationConfig()
+    start = time.perf_counter()
+    size = config.model.image_size
+    texts = TextIndex.of(dictionary).texts
+    frames, skipped = demo_frames(demos, dictionary, task, size)
+    held = split_groups(frames.group, config.holdout, config.seed)
+    test_mask = np.isin(frames.group, list(held))
+    timing = {"demo_frames": round(time.perf_counter() - start, 1)}
+    nm = FrameSet.empty(size)
+    episodes = config.near_miss_episodes if config.hard_negatives else 0
+    if episodes:
+        task_id = progress.add_task("near-miss episodes", total=3 * episodes) if progress else None
+        t0 = time.perf_counter()
+        nm = near_miss_frames(
+            task,
+            dictionary,
+            episodes,
+            config.near_miss_frames,
+            config.seed,
+            image_size,
+            size,
+            (lambda: progress.advance(task_id)) if progress else None,
+        )
+        timing["near_miss"] = round(time.perf_counter() - t0, 1)
+    nm_held = split_groups(nm.group, config.holdout, config.seed + 1)
+    nm_test = np.isin(nm.group, list(nm_held))
+    with torch.random.fork_rng():
+        torch.manual_seed(config.seed)
+        evaluator = CompactEvaluator(
+            config.model,
+            basis_texts=texts,
+            task=task,
+            fingerprint=dictionary_fingerprint(dictionary),
+            instruction=dictionary.task_description,
+        )
+    evaluator.raw_text_embeddings([dictionary.task_description])
+    train, nm_train = frames.subset(~test_mask), nm.subset(~nm_test)
+    steps = config.epochs * max(1, math.ceil((len(train) + len(nm_train)) / config.batch_size))
+    train_id = progress.add_task("training", total=steps) if progress else None
+    t0 = time.perf_counter()
+    history = train_evaluator(
+        evaluator,
+        dictionary,
+        train,
+        nm_train,
+        config,
+        (lambda n, loss: progress.advance(train_id, n)) if progress else None,
+    )
+    timing["train"] = round(time.perf_counter() - t0, 1)
+    figures = heldout_figures(
+        evaluator, dictionary, frames.subset(test_mask), nm.subset(nm_test), config.hard_negatives
+    )
+    report = {
+        "task": task,
+        "num_stages": dictionary.num_stages,
+        "demos": len(demos),
+        "demos_unsegmented": skipped,
+        "heldout_demos": sorted(held),
+        "train_frames": int(len(train)),
+        "near_miss_train_frames": int(len(nm_train)),
+        "heldout": figures,
+        "loss_history": history,
+        "seconds": round(time.perf_counter() - start, 1),
+        "seconds_by_phase": timing,
+        "config": {**asdict(config), "model": asdict(config.model)},
+    }
+    evaluator.metadata = report
+    return evaluator, report
