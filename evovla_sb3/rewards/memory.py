@@ -43,7 +43,9 @@ first step, then ``min(t, K)`` selected items at step ``t``: a policy consuming 
 accept an all-False mask on the first step.
 
 Training target (:meth:`LongHorizonMemory.learn`): the readout logit of the last :meth:`step`
-predicts whether the *next* stage reward is positive, ``y = 1[r_stage(t+1) > 0]``, with binary
+predicts whether the *next* stage reward is positive, ``y = 1[r_stage(t+1) > epsilon]``
+(``progress_epsilon``, default 1e-3: an EMA creeping towards a constant score gives tiny positive
+r_stage values for ever, which are not progress), with binary
 cross-entropy; Adam (own optimizer, ``lr``) over all memory parameters (projection, ``Wq``,
 ``Wk``, ``Wv``, ``w_g``, GRU, readout), stepped once per window of ``bptt_steps`` steps with the
 window's mean loss back-propagated through its GRU states (truncated BPTT); the stored items
@@ -98,6 +100,8 @@ class MemoryConfig:
         bptt_steps: truncated-BPTT window of :meth:`LongHorizonMemory.learn`, int >= 1: the
             losses of this many steps are summed and back-propagated through the GRU states
             together, then one Adam step runs and the state graph is cut (1 = one-step gradients).
+        progress_epsilon: r_stage above this counts as progress in the training target, finite
+            >= 0 (default 1e-3; 0 is the plain sign).
     """
 
     length: int = 16
@@ -111,6 +115,7 @@ class MemoryConfig:
     w_recency: float = 1.0
     w_redundancy: float = 1.0
     bptt_steps: int = 8
+    progress_epsilon: float = 1e-3
 
     def __post_init__(self) -> None:
         def bad(name: str, rule: str) -> InvalidConfigError:
@@ -136,7 +141,7 @@ class MemoryConfig:
         v = self.write_rate
         if isinstance(v, bool) or not isinstance(v, numbers.Real) or not 0 <= v <= 1:
             raise bad("write_rate", "a number in [0, 1]")
-        for name in ("w_usage", "w_recency", "w_redundancy"):
+        for name in ("w_usage", "w_recency", "w_redundancy", "progress_epsilon"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, numbers.Real) or not 0 <= v < math.inf:
                 raise bad(name, "a finite number >= 0")
@@ -347,7 +352,7 @@ class LongHorizonMemory(nn.Module):
         }
 
     def learn(self, r_stage_next) -> float:
-        """BCE of the last step's readout logit against ``1[r_stage_next > 0]``; its value.
+        """BCE of the last step's readout logit against ``1[r_stage_next > epsilon]``; its value.
 
         The loss joins the current truncated-BPTT window; once the window holds ``bptt_steps``
         steps, their mean is back-propagated (through the GRU states of the window), one Adam
@@ -360,7 +365,9 @@ class LongHorizonMemory(nn.Module):
             self._pending = self._pending_ok = None
             return math.nan
         ok = self._pending_ok
-        loss = F.binary_cross_entropy_with_logits(self._pending[ok], (y[ok] > 0).to(y.dtype))
+        loss = F.binary_cross_entropy_with_logits(
+            self._pending[ok], (y[ok] > self.config.progress_epsilon).to(y.dtype)
+        )
         self._pending = self._pending_ok = None
         self._losses.append(loss)
         if self._graph_steps >= self.config.bptt_steps:
