@@ -1,0 +1,281 @@
+"""DualValuePPO: SB3 equivalence at rho = 0, GAE per stream by hand, bootstraps, refusals."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+from stable_baselines3 import PPO
+from stable_baselines3.common.buffers import RolloutBuffer
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor, VecNormalize
+from test_policy import SMALL, FakeDictEnv
+
+from evovla_sb3.algos import DualRolloutBuffer, DualValuePPO
+from evovla_sb3.algos.dual_ppo import NotDualPolicyError, RewardNormalizationError
+from evovla_sb3.errors import InvalidConfigError
+from evovla_sb3.policies import EvoVLAPolicy
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread():
+    """These models are tiny: one thread is faster, and immune to a busy 2-core machine."""
+    threads = th.get_num_threads()
+    th.set_num_threads(1)
+    yield
+    th.set_num_threads(threads)
+
+
+def venv_of(*envs):
+    return DummyVecEnv([lambda e=e: e for e in envs])
+
+
+def model_of(cls, venv, **kwargs):
+    args = dict(n_steps=24, batch_size=8, n_epochs=1, gamma=0.995, gae_lambda=0.95, seed=0)
+    args.update(kwargs)
+    return cls(EvoVLAPolicy, venv, device="cpu", policy_kwargs=SMALL, **args)
+
+
+def collect(model, seed: int = 7):
+    _, callback = model._setup_learn(10_000, None)
+    th.manual_seed(seed)  # same action noise for both algorithms
+    assert model.collect_rollouts(model.env, callback, model.rollout_buffer, model.n_steps)
+    return model.rollout_buffer
+
+
+def test_rho_zero_without_intrinsic_reproduces_sb3_ppo_exactly():
+    envs_ppo = [FakeDictEnv(max_steps=6) for _ in range(2)]
+    envs_dual = [FakeDictEnv(max_steps=6) for _ in range(2)]
+    ppo = model_of(PPO, venv_of(*envs_ppo), n_steps=40)
+    dual = model_of(DualValuePPO, venv_of(*envs_dual), n_steps=40, rho=0.0)
+    dual.policy.load_state_dict(ppo.policy.state_dict())
+    a, b = collect(ppo), collect(dual)
+    # the rollout held terminations and timeouts (whose reward SB3 bootstraps from V_e)
+    assert sum(e.n_truncated for e in envs_ppo) >= 2 and sum(e.n_terminated for e in envs_ppo) >= 2
+    assert a.episode_starts[1:].sum() >= 4
+    for name in ("actions", "rewards", "episode_starts", "values", "log_probs"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    np.testing.assert_array_equal(a.advantages, b.advantages)
+    np.testing.assert_array_equal(a.returns, b.returns)
+    # r_i is 0; only the timeouts carry gamma * V_i(terminal observation)
+    assert np.count_nonzero(b.rewards_intrinsic) == sum(e.n_truncated for e in envs_dual)
+    # the same buffer contents give the same minibatches (same permutation seed)
+    np.random.seed(3)  # noqa: NPY002  (SB3's buffers draw from the global generator)
+    sample_a = next(a.get(32))
+    np.random.seed(3)  # noqa: NPY002
+    sample_b = next(b.get(32))
+    for x, y in zip(sample_a[1:], sample_b[1:6], strict=True):
+        assert th.equal(x, y)
+
+
+def reference_gae(rewards, values, starts, last_value, last_done, gamma, lam):
+    """Direct sum A_t = sum_k (gamma lam)^k delta_{t+k} up to the episode's end, one env."""
+    n = len(rewards)
+    next_values = np.append(values[1:], last_value)
+    ends = np.append(starts[1:], last_done).astype(bool)  # step t ended its episode
+    deltas = rewards + gamma * next_values * ~ends - values
+    out = np.zeros(n)
+    for t in range(n):
+        for k in range(t, n):
+            out[t] += (gamma * lam) ** (k - t) * deltas[k]
+            if ends[k]:
+                break
+    return out
+
+
+def test_gae_per_stream_and_combined_advantage_by_hand():
+    space = spaces.Box(-1, 1, (2,), np.float32)
+    buffer = DualRolloutBuffer(5, space, space, device="cpu", gamma=0.9, gae_lambda=0.8)
+    r_e = np.array([0.0, 1.0, 0.0, 0.0, 2.0])
+    r_i = np.array([0.5, 0.0, 0.25, 1.0, 0.0])
+    v_e = np.array([0.1, 0.2, 0.3, 0.4, 0.5])
+    v_i = np.array([1.0, -1.0, 0.5, 0.0, 2.0])
+    starts = np.array([1, 0, 1, 0, 0])  # an episode ends after step 1
+    for t in range(5):
+        buffer.add(
+            np.zeros((1, 2)),
+            np.zeros((1, 2)),
+            np.array([r_e[t]]),
+            np.array([starts[t]]),
+            th.tensor([v_e[t]]),
+            th.tensor([0.0]),
+            reward_intrinsic=np.array([r_i[t]]),
+            value_intrinsic=th.tensor([v_i[t]]),
+        )
+    buffer.compute_returns_and_advantage(
+        th.tensor([3.0]), np.array([False]), last_values_intrinsic=th.tensor([-2.0]), rho=0.6
+    )
+    a_e = reference_gae(r_e, v_e, starts, 3.0, False, 0.9, 0.8)
+    a_i = reference_gae(r_i, v_i, starts, -2.0, False, 0.9, 0.8)
+    np.testing.assert_allclose(buffer.advantages_extrinsic[:, 0], a_e, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(buffer.advantages_intrinsic[:, 0], a_i, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(buffer.advantages[:, 0], 0.4 * a_e + 0.6 * a_i, rtol=1e-5)
+    # returns: each critic's own TD(lambda) target; r_i enters unweighted (no rho in it)
+    np.testing.assert_allclose(buffer.returns[:, 0], a_e + v_e, rtol=1e-5)
+    np.testing.assert_allclose(buffer.returns_intrinsic[:, 0], a_i + v_i, rtol=1e-5)
+    # the second step's V_i return: r_i = 0 and the episode ended, so it is exactly 0
+    assert buffer.returns_intrinsic[1, 0] == pytest.approx(0.0, abs=1e-6)
+    # and the extrinsic stream equals SB3's own RolloutBuffer on the same data
+    sb3 = RolloutBuffer(5, space, space, device="cpu", gamma=0.9, gae_lambda=0.8)
+    for t in range(5):
+        sb3.add(
+            np.zeros((1, 2)),
+            np.zeros((1, 2)),
+            np.array([r_e[t]]),
+            np.array([starts[t]]),
+            th.tensor([v_e[t]]),
+            th.tensor([0.0]),
+        )
+    sb3.compute_returns_and_advantage(th.tensor([3.0]), np.array([False]))
+    np.testing.assert_array_equal(sb3.advantages, buffer.advantages_extrinsic)
+    np.testing.assert_array_equal(sb3.returns, buffer.returns)
+
+
+def test_timeouts_bootstrap_each_stream_from_its_own_critic():
+    truncating = FakeDictEnv(max_steps=5, terminate_at=None, reward_e=1.0, reward_i=0.5)
+    terminating = FakeDictEnv(max_steps=50, terminate_at=3, reward_e=1.0, reward_i=0.5)
+    model = model_of(DualValuePPO, venv_of(truncating, terminating), n_steps=12, batch_size=8)
+    with th.no_grad():  # constant critics: V_e = 2, V_i = -1 everywhere
+        for head, bias in ((model.policy.value_net, 2.0), (model.policy.value_net_intrinsic, -1.0)):
+            head.weight.zero_()
+            head.bias.fill_(bias)
+    buffer = collect(model)
+    g = np.float32(0.995)
+    expected_e, expected_i = np.ones((12, 2), np.float32), np.full((12, 2), 0.5, np.float32)
+    for step in (4, 9):  # env 0 times out after 5 steps: both streams bootstrapped
+        expected_e[step, 0] += g * 2.0
+        expected_i[step, 0] += g * -1.0
+    np.testing.assert_allclose(buffer.rewards, expected_e, rtol=1e-6)  # env 1: terminal, none
+    np.testing.assert_allclose(buffer.rewards_intrinsic, expected_i, rtol=1e-6)
+
+
+def test_each_critic_learns_its_own_return():
+    steps, gamma, r_e, r_i = 8, 0.9, 1.0, 0.25
+    envs = [
+        FakeDictEnv(
+            ("proprio",), max_steps=100, terminate_at=steps, reward_e=r_e, reward_i=r_i, noise=False
+        )
+        for _ in range(4)
+    ]
+    model = DualValuePPO(
+        EvoVLAPolicy,
+        venv_of(*envs),
+        n_steps=32,
+        batch_size=64,
+        gamma=gamma,
+        learning_rate=1e-3,
+        seed=0,
+        device="cpu",
+        policy_kwargs=dict(features_dim=32, net_arch=dict(pi=[32], vf=[32])),
+    )
+    model.learn(4096)
+    proprio = np.zeros((steps, 14), np.float32)
+    proprio[:, 0] = np.arange(steps) / 100
+    with th.no_grad():
+        v_e, v_i = model.policy.predict_values_dual(
+            model.policy.obs_to_tensor({"proprio": proprio})[0]
+        )
+    remaining = steps - np.arange(steps)
+    ret = (1 - gamma**remaining) / (1 - gamma)  # discounted return of a unit reward
+    v_e, v_i = v_e.numpy().ravel(), v_i.numpy().ravel()
+    assert np.abs(v_e - r_e * ret).mean() < 0.3, (v_e, r_e * ret)
+    assert np.abs(v_i - r_i * ret).mean() < 0.1, (v_i, r_i * ret)  # unweighted by rho
+    assert np.abs(v_i - r_e * ret).mean() > 2.0 and np.abs(v_e - r_i * ret).mean() > 2.0
+
+
+def test_learn_smoke_logs_both_value_losses_and_reward_terms():
+    venv = VecMonitor(venv_of(*(FakeDictEnv(reward_i=0.5) for _ in range(2))))
+    model = model_of(DualValuePPO, venv, n_steps=16)
+    collect(model)
+    logged = model.logger.name_to_value
+    assert logged["rollout/reward_intrinsic"] == pytest.approx(0.5)
+    assert logged["rollout/reward_stage"] == pytest.approx(0.5)
+    assert {"rollout/reward_extrinsic", "rollout/reward_curiosity"} <= set(logged)
+    model.train()
+    assert {"train/value_loss", "train/value_loss_intrinsic"} <= set(logged)
+    assert np.isfinite(logged["train/value_loss_intrinsic"])
+    model.learn(128)
+    assert model.num_timesteps >= 128
+
+
+def test_save_load_keeps_rho(tmp_path):
+    model = model_of(DualValuePPO, venv_of(FakeDictEnv()), n_steps=16, rho=0.3)
+    model.save(tmp_path / "dual.zip")
+    loaded = DualValuePPO.load(tmp_path / "dual.zip", env=venv_of(FakeDictEnv()), device="cpu")
+    assert loaded.rho == 0.3
+    loaded.learn(16)
+
+
+def test_refuses_reward_normalization_anywhere_in_the_stack():
+    with pytest.raises(RewardNormalizationError, match="norm_reward=False"):
+        model_of(DualValuePPO, VecNormalize(venv_of(FakeDictEnv()), norm_obs=False))
+    nested = VecMonitor(VecNormalize(venv_of(FakeDictEnv()), norm_obs=False))
+    with pytest.raises(RewardNormalizationError):
+        model_of(DualValuePPO, nested)
+    ok = VecNormalize(venv_of(FakeDictEnv()), norm_obs=False, norm_reward=False)
+    model = model_of(DualValuePPO, ok)
+    with pytest.raises(RewardNormalizationError):
+        model.set_env(VecNormalize(venv_of(FakeDictEnv()), norm_obs=False))
+
+
+def test_refuses_a_policy_without_dual_critics_and_bad_rho():
+    with pytest.raises(NotDualPolicyError, match="EvoVLAPolicy"):
+        DualValuePPO("MultiInputPolicy", venv_of(FakeDictEnv()), n_steps=16, batch_size=16)
+    with pytest.raises(InvalidConfigError, match="rho"):
+        DualValuePPO(EvoVLAPolicy, venv_of(FakeDictEnv()), rho=1.5)
+    with pytest.raises(InvalidConfigError, match="rollout_buffer_class"):
+        DualValuePPO(EvoVLAPolicy, venv_of(FakeDictEnv()), rollout_buffer_class=RolloutBuffer)
+    # the alias resolves to the dual policy
+    model = DualValuePPO(
+        "EvoVLAPolicy", venv_of(FakeDictEnv()), n_steps=16, batch_size=16, policy_kwargs=SMALL
+    )
+    assert isinstance(model.policy, EvoVLAPolicy)
+
+
+class RecordInfos(BaseCallback):
+    """Keeps every step's infos, to compare with what the buffer stored."""
+
+    def __init__(self):
+        super().__init__()
+        self.steps = []
+
+    def _on_step(self) -> bool:
+        self.steps.append([dict(info) for info in self.locals["infos"]])
+        return True
+
+
+def test_trains_on_the_real_shaping_stack():
+    import dataclasses
+
+    from tiny_scorer import TinyScorer
+
+    from evovla_sb3.envs import make_env
+    from evovla_sb3.rewards.shaping import ShapingConfig
+    from evovla_sb3.stages.pipeline import load_shipped_dictionary
+    from evovla_sb3.wrappers import VecEvoVLAReward
+
+    cfg = ShapingConfig()
+    cfg.poe = dataclasses.replace(cfg.poe, width=32, batch_size=16, replay_size=256)
+    cfg.memory = dataclasses.replace(cfg.memory, dim=16, length=8, top_k=2, gru_hidden=16)
+    venv = VecEvoVLAReward(
+        DummyVecEnv(
+            [lambda: make_env("stack", obs_mode="pixels", image_size=16, max_episode_steps=5)] * 2
+        ),
+        TinyScorer(),
+        load_shipped_dictionary("stack"),
+        cfg,
+    )
+    model = model_of(DualValuePPO, venv, n_steps=8)
+    record = RecordInfos()
+    model.learn(16, callback=record)
+    assert set(model.policy.observation_space.spaces) >= {"stage", "memory", "instruction"}
+    buffer = model.rollout_buffer
+    for t, infos in enumerate(record.steps):
+        for i, info in enumerate(infos):
+            if info.get("TimeLimit.truncated"):
+                continue  # bootstrapped from the critics, checked with constant ones above
+            assert buffer.rewards[t, i] == np.float32(info["reward_extrinsic"])
+            assert buffer.rewards_intrinsic[t, i] == np.float32(info["reward_intrinsic"])
+    assert any(info.get("TimeLimit.truncated") for infos in record.steps for info in infos)
+    venv.close()
