@@ -9,7 +9,7 @@ Observation (a ``Dict``; which keys depends on ``obs_mode``):
 * ``image`` / ``wrist_image``: third-person and wrist RGB, ``uint8 (H, W, 3)`` (pixels, both);
 * ``proprio``: 6 joint angles (rad), pad opening (m), TCP position (m) and wxyz quaternion (14);
 * ``state``: position and wxyz quaternion of every manipulated object (state, both). It is
-  privileged: policies refuse it unless told ``allow_privileged_state=True``.
+  privileged: EvoVLAPolicy refuses it unless told ``allow_privileged=True``.
 
 ``info`` from reset on always holds ``is_success`` (bool), ``stage_gt`` (int, evaluation-only),
 ``stage_complete`` (bool array, evaluation-only), ``unstable`` (0, or the reason code below) and
