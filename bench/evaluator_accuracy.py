@@ -17,28 +17,35 @@ table to stderr and one JSON line per task to stdout.
 
 from __future__ import annotations
 
-import argparse
-import json
-import time
+import os
 
-import numpy as np
-from rich.console import Console
-from rich.table import Table
+# before torch loads (stable-baselines3 imports it): MUJOCO_GL for offscreen rendering, and
+# passive OpenMP waiting, without which the reward models' small ops spin ~10x slower here
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-from evovla_sb3.data.demos import Demo
-from evovla_sb3.envs import make_env, task_class
-from evovla_sb3.envs.expert import ScriptedExpert
-from evovla_sb3.envs.perturbations import NEAR_MISS_POLICIES
-from evovla_sb3.rewards.calibration import (
+import argparse  # noqa: E402
+import json  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+from rich.console import Console  # noqa: E402
+from rich.table import Table  # noqa: E402
+
+from evovla_sb3.data.demos import Demo  # noqa: E402
+from evovla_sb3.envs import make_env, task_class  # noqa: E402
+from evovla_sb3.envs.expert import ScriptedExpert  # noqa: E402
+from evovla_sb3.envs.perturbations import NEAR_MISS_POLICIES  # noqa: E402
+from evovla_sb3.rewards.calibration import (  # noqa: E402
     FrameSet,
     frame_scores,
     heldout_figures,
     near_miss_frames,
     segment_labels,
 )
-from evovla_sb3.rewards.compact import CompactEvaluator, load_default_evaluator
-from evovla_sb3.stages.offline import segment
-from evovla_sb3.stages.pipeline import load_shipped_dictionary
+from evovla_sb3.rewards.compact import CompactEvaluator, load_default_evaluator  # noqa: E402
+from evovla_sb3.stages.offline import segment  # noqa: E402
+from evovla_sb3.stages.pipeline import load_shipped_dictionary  # noqa: E402
 
 BENCH_SEED = 900_000  # episode seeds of the held-out expert rollouts
 NEAR_MISS_SEED = 77  # calibration seed slot of the held-out near misses (calibration uses 0)

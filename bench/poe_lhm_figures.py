@@ -19,17 +19,24 @@ Three figures, one run, the shaping code the wrappers run (``rewards/terms.py``)
 
 from __future__ import annotations
 
-import argparse
-import json
+import os
 
-import numpy as np
+# before torch loads (stable-baselines3 imports it): MUJOCO_GL for offscreen rendering, and
+# passive OpenMP waiting, without which the reward models' small ops spin ~10x slower here
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-from evovla_sb3.envs import make_env
-from evovla_sb3.envs.expert import ScriptedExpert
-from evovla_sb3.rewards.shaping import EvoVLAShaping, ShapingConfig
-from evovla_sb3.rewards.terms import CuriosityTerm, relative_pose_batch
-from evovla_sb3.stages.pipeline import load_shipped_dictionary
-from evovla_sb3.wrappers.providers import DiscoversePoseProvider
+import argparse  # noqa: E402
+import json  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from evovla_sb3.envs import make_env  # noqa: E402
+from evovla_sb3.envs.expert import ScriptedExpert  # noqa: E402
+from evovla_sb3.rewards.shaping import EvoVLAShaping, ShapingConfig  # noqa: E402
+from evovla_sb3.rewards.terms import CuriosityTerm, relative_pose_batch  # noqa: E402
+from evovla_sb3.stages.pipeline import load_shipped_dictionary  # noqa: E402
+from evovla_sb3.wrappers.providers import DiscoversePoseProvider  # noqa: E402
 
 TARGET = "cube_b"
 

@@ -15,11 +15,18 @@ best iteration and the CPU time per step are the steadier estimates of the intri
 
 from __future__ import annotations
 
-import argparse
-import json
 import os
-import statistics
-import time
+
+# before torch loads (stable-baselines3 imports it): MUJOCO_GL for offscreen rendering, and
+# passive OpenMP waiting, without which the reward models' small ops spin ~10x slower here
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import os  # noqa: E402
+import statistics  # noqa: E402
+import time  # noqa: E402
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 

@@ -23,22 +23,29 @@ Figures printed per task:
 
 from __future__ import annotations
 
-import argparse
-import dataclasses
-import json
-import time
-from dataclasses import dataclass
+import os
 
-import numpy as np
+# before torch loads (stable-baselines3 imports it): MUJOCO_GL for offscreen rendering, and
+# passive OpenMP waiting, without which the reward models' small ops spin ~10x slower here
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-from evovla_sb3.data.demos import Demo
-from evovla_sb3.envs import make_env, task_class
-from evovla_sb3.evaluation.policies import make_policy
-from evovla_sb3.rewards.hallucination import HallucinationMeter
-from evovla_sb3.rewards.sar import SARConfig, StageTracker
-from evovla_sb3.stages.offline import segment
-from evovla_sb3.stages.pipeline import load_shipped_dictionary
-from evovla_sb3.stages.recall import stage_recall
+import argparse  # noqa: E402
+import dataclasses  # noqa: E402
+import json  # noqa: E402
+import time  # noqa: E402
+from dataclasses import dataclass  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from evovla_sb3.data.demos import Demo  # noqa: E402
+from evovla_sb3.envs import make_env, task_class  # noqa: E402
+from evovla_sb3.evaluation.policies import make_policy  # noqa: E402
+from evovla_sb3.rewards.hallucination import HallucinationMeter  # noqa: E402
+from evovla_sb3.rewards.sar import SARConfig, StageTracker  # noqa: E402
+from evovla_sb3.stages.offline import segment  # noqa: E402
+from evovla_sb3.stages.pipeline import load_shipped_dictionary  # noqa: E402
+from evovla_sb3.stages.recall import stage_recall  # noqa: E402
 
 TOLERANCE = 8  # steps
 SEED_BASE = 10_000  # held out: demos and calibration use small seeds

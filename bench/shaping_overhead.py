@@ -1,6 +1,8 @@
 """Cost of the EvoVLA reward on Stack with both cameras: batched VecEnv wrapper vs per-env wrappers.
 
-For 1, 4 and 8 envs, in one process and one run, with the same seeded actions:
+For 1, 4 and 8 envs, in one process and one run, with the same seeded actions, the three
+stacks stepped in alternating blocks of 10 steps (so load drifts on a shared machine hit them
+alike):
 
 * ``bare``: a DummyVecEnv of the task;
 * ``vec``: the full stack through :class:`~evovla_sb3.wrappers.vec.VecEvoVLAReward`;
@@ -16,18 +18,25 @@ around each raw env) and its per-env / batched ratio, and the number of text-enc
 
 from __future__ import annotations
 
-import argparse
-import json
-import time
+import os
 
-import gymnasium as gym
-import numpy as np
-from stable_baselines3.common.vec_env import DummyVecEnv
+# before torch loads (stable-baselines3 imports it): MUJOCO_GL for offscreen rendering, and
+# passive OpenMP waiting, without which the reward models' small ops spin ~10x slower here
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-from evovla_sb3.envs import make_env
-from evovla_sb3.rewards.shaping import ShapingConfig
-from evovla_sb3.stages.pipeline import load_shipped_dictionary
-from evovla_sb3.wrappers import VecEvoVLAReward, shape_env
+import argparse  # noqa: E402
+import json  # noqa: E402
+import time  # noqa: E402
+
+import gymnasium as gym  # noqa: E402
+import numpy as np  # noqa: E402
+from stable_baselines3.common.vec_env import DummyVecEnv  # noqa: E402
+
+from evovla_sb3.envs import make_env  # noqa: E402
+from evovla_sb3.rewards.shaping import ShapingConfig  # noqa: E402
+from evovla_sb3.stages.pipeline import load_shipped_dictionary  # noqa: E402
+from evovla_sb3.wrappers import VecEvoVLAReward, shape_env  # noqa: E402
 
 
 class Timed(gym.Wrapper):
@@ -50,7 +59,8 @@ class Timed(gym.Wrapper):
         return out
 
 
-def measure(kind: str, n: int, args, actions, dictionary, make_scorer) -> dict:
+def build(kind: str, n: int, args, dictionary, make_scorer):
+    """One VecEnv of ``kind`` with its raw-env clock and scorer."""
     clock = [0.0]
     scorer = make_scorer() if kind != "bare" else None
 
@@ -67,20 +77,40 @@ def measure(kind: str, n: int, args, actions, dictionary, make_scorer) -> dict:
             venv = VecEvoVLAReward(venv, scorer, dictionary, ShapingConfig())
     venv.seed(0)
     venv.reset()
-    for a in actions[: args.warmup]:
-        venv.step(a[:n])
-    clock[0] = 0.0
-    t0 = time.perf_counter()
-    for a in actions[args.warmup :]:
-        venv.step(a[:n])
-    total = time.perf_counter() - t0
-    steps = len(actions) - args.warmup
-    venv.close()
-    return {
-        "step_ms": 1000 * total / steps,
-        "shaping_ms": 1000 * (total - clock[0]) / steps,
-        "text_encoder_calls": None if scorer is None else scorer.text_encoder_calls,
-    }
+    return venv, clock, scorer
+
+
+def measure_all(n: int, args, actions, dictionary, make_scorer) -> dict:
+    """Step the three stacks in alternating blocks (load drifts hit all three alike)."""
+    kinds = ("bare", "vec", "per-env")
+    stacks = {k: build(k, n, args, dictionary, make_scorer) for k in kinds}
+    for venv, _, _ in stacks.values():
+        for a in actions[: args.warmup]:
+            venv.step(a[:n])
+    total = dict.fromkeys(kinds, 0.0)
+    inside = dict.fromkeys(kinds, 0.0)
+    timed = actions[args.warmup :]
+    block = 10
+    for start in range(0, len(timed), block):
+        for kind in kinds:
+            venv, clock, _ = stacks[kind]
+            clock[0] = 0.0
+            t0 = time.perf_counter()
+            for a in timed[start : start + block]:
+                venv.step(a[:n])
+            total[kind] += time.perf_counter() - t0
+            inside[kind] += clock[0]
+    steps = len(timed)
+    out = {}
+    for kind in kinds:
+        venv, _, scorer = stacks[kind]
+        out[kind] = {
+            "step_ms": 1000 * total[kind] / steps,
+            "shaping_ms": 1000 * (total[kind] - inside[kind]) / steps,
+            "text_encoder_calls": None if scorer is None else scorer.text_encoder_calls,
+        }
+        venv.close()
+    return out
 
 
 def main() -> None:
@@ -101,11 +131,7 @@ def main() -> None:
     actions = rng.uniform(-1, 1, size=(args.warmup + args.steps, max(counts), 7))
     results = {}
     for n in counts:
-        row = {}
-        for kind in ("bare", "vec", "per-env"):
-            row[kind] = measure(
-                kind, n, args, actions, dictionary, lambda: load_default_evaluator(args.task)
-            )
+        row = measure_all(n, args, actions, dictionary, lambda: load_default_evaluator(args.task))
         row["vec_over_bare"] = row["vec"]["step_ms"] / row["bare"]["step_ms"]
         row["per_env_over_bare"] = row["per-env"]["step_ms"] / row["bare"]["step_ms"]
         row["shaping_per_env_over_batched"] = (

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # see evovla_sb3/__init__.py
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402

@@ -148,7 +148,8 @@ class POEConfig:
         lambda_forward: weight of ``L_F`` in the world-model loss (paper: 1.0).
         lambda_inverse: weight of ``L_I`` (paper: 0.1).
         replay_size: ring-buffer capacity in transitions (recent ones overwrite the oldest).
-        batch_size: transitions per gradient step, drawn uniformly with replacement.
+        batch_size: transitions per gradient step, drawn uniformly with replacement (the paper
+            gives none; 128 keeps the one update per VecEnv step a small part of a step).
         updates_per_step: gradient steps per :meth:`PoseCuriosity.step` call (0 freezes the models).
         loss_ema: EMA weight of the smoothed forward loss ``L_F_bar`` in (0, 1].
         delta_scale: unit (m and rad per step) of the models' predicted pose change, > 0.
@@ -165,7 +166,7 @@ class POEConfig:
     lambda_forward: float = 1.0
     lambda_inverse: float = 0.1
     replay_size: int = 4096
-    batch_size: int = 256
+    batch_size: int = 128
     updates_per_step: int = 1
     loss_ema: float = 0.05
     delta_scale: float = 0.05
