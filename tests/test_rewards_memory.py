@@ -214,3 +214,16 @@ def test_input_validation():
         mem.step(torch.full((2, D_IN), float("nan")), torch.zeros(2))
     with pytest.raises(InvalidConfigError):
         LongHorizonMemory(0, MemoryConfig(input_dim=D_IN))
+
+
+def test_items_stay_bounded_over_long_repeated_selection():
+    # a long episode of near-identical latents selects the same items again and again; with
+    # write-back of LN(x~) the store keeps the scale of LayerNorm-ed latents (|m| ~ sqrt(d))
+    mem = _mem(n=1, length=8, top_k=4)
+    with torch.no_grad():
+        mem.w_v.weight.mul_(20.0)  # a large value gain: the raw write-back would blow up
+    lat = _lat(1, 0)
+    for _ in range(600):
+        out = mem.step(lat + 0.01 * torch.randn_like(lat), torch.zeros(1))
+    assert torch.isfinite(mem.items).all() and torch.isfinite(out["progress_gate"]).all()
+    assert float(mem.items.norm(dim=-1).max()) <= 1.01 * mem.config.dim**0.5

@@ -28,8 +28,11 @@ are returned detached, so no gradient reaches the policy or the memory through `
 
 Write-back and insertion (no_grad, after the readout, in this order):
 
-* write-back of ``x~`` to the selected items only: ``m_i <- (1 - beta a~_i) m_i + beta a~_i x~``
-  for ``i in S`` (``beta = write_rate``); their selection counts ``c_i`` grow by 1.
+* write-back of ``LN(x~)`` to the selected items only:
+  ``m_i <- (1 - beta a~_i) m_i + beta a~_i LN(x~)`` for ``i in S`` (``beta = write_rate``); their
+  selection counts ``c_i`` grow by 1. The LayerNorm keeps written items on the scale of inserted
+  ones: ``x~`` mixes in ``h = sum a~_i W_v m_i``, so writing it back raw fed ``W_v``'s gain into
+  the store on every selection, and over a 400-step episode the items grew to 1e37 and then NaN.
 * insertion of ``x`` (the projected latent, not ``x~``) every step with timestamp ``t``: into the
   first empty slot while there is one, else it **replaces** (no averaging) the valid item of lowest
   utility ``U_i = w_u * usage_i + w_r * recency_i - w_d * redundancy_i`` with
@@ -327,10 +330,11 @@ class LongHorizonMemory(nn.Module):
         with torch.no_grad():
             rows = torch.arange(n, device=x.device).unsqueeze(1).expand(n, K)
             beta = cfg.write_rate * w.detach() * sel_mask
+            written = F.layer_norm(fused.detach(), (d,))
             old = self.items[rows, idx]
             self.items[rows, idx] = torch.where(
                 sel_mask.unsqueeze(-1),
-                (1 - beta).unsqueeze(-1) * old + beta.unsqueeze(-1) * fused.detach().unsqueeze(1),
+                (1 - beta).unsqueeze(-1) * old + beta.unsqueeze(-1) * written.unsqueeze(1),
                 old,
             )
             self.uses[rows, idx] += sel_mask.to(self.uses.dtype)
