@@ -5,7 +5,7 @@ from __future__ import annotations
 import typer
 
 from evovla_sb3 import __version__
-from evovla_sb3.cli import calibrate, demos, evaluate, stages
+from evovla_sb3.cli import calibrate, demos, evaluate, stages, train
 
 app = typer.Typer(
     name="evovla",
@@ -18,6 +18,7 @@ app.command("eval")(evaluate.eval_command)
 app.add_typer(stages.app, name="stages")
 app.add_typer(demos.app, name="demos")
 app.command("calibrate")(calibrate.calibrate_command)
+app.command("train")(train.train_command)
 
 
 def _version(value: bool) -> None:

@@ -17,7 +17,6 @@ from evovla_sb3.evaluation.policies import POLICIES
 from evovla_sb3.evaluation.runner import EvalSummary, evaluate
 
 TaskName = Enum("TaskName", {name: name for name in TASKS}, type=str)
-PolicyName = Enum("PolicyName", {name: name for name in POLICIES}, type=str)
 
 
 def _summary_table(summary: EvalSummary) -> Table:
@@ -37,7 +36,13 @@ def _summary_table(summary: EvalSummary) -> Table:
 
 def eval_command(
     task: Annotated[TaskName, typer.Option(help="Discoverse-L task.")],
-    policy: Annotated[PolicyName, typer.Option(help="Policy to evaluate.")] = PolicyName.expert,
+    policy: Annotated[
+        str,
+        typer.Option(
+            help=f"Reference policy ({', '.join(POLICIES)}) or a checkpoint bundle folder "
+            "written by `evovla train` (e.g. OUT/final)."
+        ),
+    ] = "expert",
     episodes: Annotated[int, typer.Option(min=1, help="Number of episodes.")] = 10,
     seed: Annotated[int, typer.Option(min=0, help="Episode i uses seed SEED + i.")] = 0,
     json_out: Annotated[
@@ -50,11 +55,88 @@ def eval_command(
         ),
     ] = None,
 ) -> None:
-    """Roll out POLICY on TASK for EPISODES seeded episodes; print a summary table to stderr."""
+    """Roll out POLICY on TASK for EPISODES seeded episodes; print a summary table to stderr.
+
+    With a checkpoint bundle as POLICY: rebuilds its env, shaping and normalization and reports
+    SR with a 95% interval, the Hallucination Rate (through the IoU stage map), per-stage
+    progress and the training run's sample efficiency. Exit 2 on bad input (an unknown policy,
+    a folder that is not a bundle, a bundle of another task).
+    """
     console = Console(stderr=True)
-    summary = evaluate(task.value, policy.value, episodes, seed, video_dir=video, console=console)
+    if policy not in POLICIES:
+        _eval_bundle(task.value, Path(policy), episodes, seed, json_out, video, console)
+        return
+    summary = evaluate(task.value, policy, episodes, seed, video_dir=video, console=console)
     console.print(_summary_table(summary))
     if summary.videos:
         console.print(f"videos: {video}")
     if json_out:
         typer.echo(json.dumps(summary.to_json()))
+
+
+def _bundle_table(out: dict) -> Table:
+    table = Table(title=f"evovla eval: {out['task']} / {out['policy']} (step {out['step']})")
+    table.add_column("figure")
+    table.add_column("value", justify="right")
+    lo, hi = out["success_rate_ci95"]
+    hr = out["hr"]
+    progress = out["stage_progress"]
+    rows = [
+        ("episodes", str(out["episodes"])),
+        ("success rate (95% CI)", f"{out['success_rate']:.1%} [{lo:.1%}, {hi:.1%}]"),
+        (
+            f"hallucination rate ({out['hr_stage_map']} map)",
+            f"undefined ({out['hr_steps']} steps, none above theta)" if hr is None else f"{hr:.1%}",
+        ),
+        (
+            "stages completed (mean)",
+            f"{np.mean(out['stages_completed']):.1f} / {out['num_stages']}",
+        ),
+        ("per-stage progress", " ".join(f"{p:.2f}" for p in progress)),
+        ("steps to 50% SR (training)", out["sample_efficiency"]["text"]),
+    ]
+    for name, value in rows:
+        table.add_row(name, value)
+    return table
+
+
+def _eval_bundle(task, path: Path, episodes, seed, json_out, video, console: Console) -> None:
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
+
+    from evovla_sb3.errors import EvoVLAError
+    from evovla_sb3.evaluation.checkpoint import evaluate_bundle
+    from evovla_sb3.training.bundle import load_bundle
+
+    def fail(message: str) -> typer.Exit:
+        console.print(f"error: {message}", markup=False, highlight=False, soft_wrap=True)
+        return typer.Exit(2)
+
+    if not path.exists():
+        raise fail(
+            f"--policy {path}: neither a reference policy ({', '.join(POLICIES)}) nor an "
+            "existing checkpoint bundle folder"
+        )
+    if video is not None:
+        raise fail("--video records reference policies only; drop it for a checkpoint bundle")
+    try:
+        bundle = load_bundle(path)
+        if bundle.task != task:
+            raise fail(
+                f"{path} is a checkpoint for task {bundle.task!r}, not {task!r}; pass --task "
+                f"{bundle.task} or a bundle trained on {task}"
+            )
+    except EvoVLAError as err:
+        raise fail(str(err)) from err
+    columns = (TextColumn(f"[bold]{task}[/] bundle"), BarColumn(), MofNCompleteColumn())
+    with Progress(*columns, TextColumn("SR {task.fields[sr]}"), console=console) as progress:
+        bar = progress.add_task("episodes", total=episodes, sr="-")
+        out, _ = evaluate_bundle(
+            path,
+            task,
+            episodes,
+            seed,
+            on_episode=lambda r: progress.update(bar, advance=1, sr=f"{r.success_rate:.0%}"),
+        )
+    console.print(_bundle_table(out))
+    if json_out:
+        typer.echo(json.dumps(out))

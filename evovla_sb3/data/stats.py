@@ -338,3 +338,49 @@ class NormalizeProprio(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
             observation["proprio"], self.clip
         ).astype(np.float32)
         return out
+
+
+class NormalizeAction(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
+    """Lets a policy act in normalized action space: the env receives ``unnormalize_action(a)``.
+
+    The policy's action ``a`` (``[-1, 1]^7``, the demos' q01..q99 range of each dimension, the
+    space BC regresses in) is clipped to [-1, 1] and mapped back to env units with the active
+    task's stats; the action space stays ``Box(-1, 1, (7,))``. Env units outside the env's own
+    [-1, 1] are clipped by the env, as for any action.
+
+    >>> import evovla_sb3
+    >>> from evovla_sb3.data.stats import NormalizeAction
+    >>> env = NormalizeAction(evovla_sb3.make_env("stack", obs_mode="state"))
+    >>> env.action(np.zeros(7)).shape
+    (7,)
+    >>> env.close()
+
+    Args:
+        env: an env with a 7-D ``Box`` action space.
+        stats: a stats dict; None loads the stats shipped for ``env.unwrapped.task_name``.
+
+    Raises:
+        UnknownTaskError, StatsError: no stats for the env's task, or a dimension mismatch.
+    """
+
+    def __init__(self, env: gym.Env, stats: dict | None = None):
+        gym.utils.RecordConstructorArgs.__init__(self, stats=stats)
+        gym.ActionWrapper.__init__(self, env)
+        if stats is None:
+            task = getattr(env.unwrapped, "task_name", None)
+            if not task:
+                raise StatsError(
+                    "NormalizeAction(stats=None) needs env.unwrapped.task_name to find the "
+                    "active task's stats; pass stats=load_stats(path) instead"
+                )
+            stats = load_task_stats(task)
+        self.normalizer = Normalizer(stats)
+        space = env.action_space
+        dims = len(stats["actions"]["q01"])
+        if not isinstance(space, spaces.Box) or space.shape != (dims,):
+            raise StatsError(f"action space {space} does not match the stats' {dims} dimensions")
+        self.action_space = spaces.Box(-1.0, 1.0, space.shape, np.float32)
+
+    def action(self, action) -> np.ndarray:
+        a = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        return self.normalizer.unnormalize_action(a)

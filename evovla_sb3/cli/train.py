@@ -1,0 +1,137 @@
+"""``evovla train``: the embedded main job (no arguments) or a configured run, resumable."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from enum import Enum
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from evovla_sb3.envs import TASKS
+from evovla_sb3.errors import EvoVLAError
+from evovla_sb3.training.config import BASELINES, TrainConfig, config_from_dict, load_config
+
+TaskName = Enum("TaskName", {name: name for name in TASKS}, type=str)
+BaselineName = Enum("BaselineName", {name: name for name in BASELINES}, type=str)
+
+
+def build_config(
+    config_file: Path | None,
+    task: str | None,
+    total_steps: int | None,
+    seed: int | None,
+    baseline: str | None,
+    ablations: list[str] | None,
+) -> TrainConfig:
+    """The run's config: the file's (or the defaults), then the flags on top, all validated."""
+    data = (
+        load_config(config_file).to_dict() if config_file is not None else TrainConfig().to_dict()
+    )
+    overrides = {
+        "task": task,
+        "total_steps": total_steps,
+        "seed": seed,
+        "baseline": baseline,
+        "ablations": list(ablations) if ablations else None,
+    }
+    data.update({k: v for k, v in overrides.items() if v is not None})
+    source = f"{config_file} + command-line flags" if config_file is not None else "flags"
+    return config_from_dict(data, source)
+
+
+def _table(report: dict) -> Table:
+    final, eff = report["final"], report["sample_efficiency"]
+    table = Table(title=f"evovla train: {report['task']} / {report['baseline']}")
+    table.add_column("figure")
+    table.add_column("value", justify="right")
+    lo, hi = final["success_rate_ci95"]
+    bc = report.get("bc_only")
+    hr = final["hr"]
+    rows = [
+        ("steps", str(report["steps"])),
+        ("final SR (95% CI)", f"{final['success_rate']:.1%} [{lo:.1%}, {hi:.1%}]"),
+        ("final HR", "undefined (no score above theta)" if hr is None else f"{hr:.1%}"),
+        ("BC-only SR", "-" if bc is None else f"{bc['success_rate']:.1%}"),
+        ("steps to 50% SR", eff["text"]),
+    ]
+    rows += [(f"time: {k}", f"{v:.1f} s") for k, v in report["wall_time_s"].items()]
+    for name, value in rows:
+        table.add_row(name, value)
+    return table
+
+
+def train_command(
+    task: Annotated[TaskName | None, typer.Option(help="Task (default: the config's).")] = None,
+    config: Annotated[
+        Path | None, typer.Option("--config", help="TOML or JSON TrainConfig file.")
+    ] = None,
+    total_steps: Annotated[
+        int | None, typer.Option(min=0, help="PPO environment steps (all envs).")
+    ] = None,
+    seed: Annotated[int | None, typer.Option(min=0, help="Seeds every part of the run.")] = None,
+    out: Annotated[
+        Path, typer.Option(help="Run folder: checkpoints/, final/, tb/, report.json, PNGs.")
+    ] = Path("runs/evovla"),
+    resume: Annotated[
+        bool, typer.Option("--resume", help="Continue from the latest bundle in --out.")
+    ] = False,
+    baseline: Annotated[
+        BaselineName | None, typer.Option(help="evovla, bc_ppo or ppo (default: the config's).")
+    ] = None,
+    ablation: Annotated[
+        list[str] | None,
+        typer.Option(help="Shaping ablation (repeatable): no_hard_negatives, no_smoothing, ..."),
+    ] = None,
+    cache: Annotated[
+        Path | None,
+        typer.Option(help="Cache of demos / dictionary / evaluator ($EVOVLA_CACHE, ~/.cache)."),
+    ] = None,
+    json_out: Annotated[
+        bool, typer.Option("--json", help="Print one JSON line with the report's figures last.")
+    ] = False,
+) -> None:
+    """Train a policy: demos, stage dictionary, evaluator (cached), BC warm start, PPO, report.
+
+    With no arguments it runs the embedded main job (TrainConfig defaults: Stack, ~20 min on
+    2 CPU cores). Exit 0 when the report is written, 2 on bad input (unknown config key,
+    out-of-range value, a --resume checkpoint of another task or policy shape, a missing
+    demos folder), checked before any work.
+    """
+    from evovla_sb3.training.pipeline import run_training, validate_run
+
+    console = Console(stderr=True)
+    try:
+        cfg = build_config(
+            config,
+            None if task is None else task.value,
+            total_steps,
+            seed,
+            None if baseline is None else baseline.value,
+            ablation,
+        )
+        validate_run(cfg, out, resume)  # everything, before any work
+    except EvoVLAError as err:
+        console.print(f"error: {err}", markup=False, highlight=False, soft_wrap=True)
+        raise typer.Exit(2) from err
+    try:
+        report = run_training(cfg, out, cache, resume, console)
+    except EvoVLAError as err:  # the run itself failed
+        console.print(f"error: {err}", markup=False, highlight=False, soft_wrap=True)
+        raise typer.Exit(1) from err
+    console.print(_table(report))
+    console.print(f"report: {out / 'report.json'}; bundle: {report['final_bundle']}")
+    if json_out:
+        keys = ("task", "baseline", "steps", "final", "bc_only", "sample_efficiency")
+        result = {k: report[k] for k in keys}
+        result.update(
+            out=str(out),
+            final_bundle=report["final_bundle"],
+            wall_time_s=report["wall_time_s"],
+            config=dataclasses.asdict(cfg),
+        )
+        typer.echo(json.dumps(result))

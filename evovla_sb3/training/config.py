@@ -1,0 +1,298 @@
+"""Training configuration: one validated dataclass, loaded from TOML or JSON, baselines by name.
+
+Every field has a documented range; :func:`load_config` refuses unknown keys and out-of-range
+values before any work starts, naming the file, the key and the fix. ``baseline`` selects the
+paper's comparison rows, all configs of the same code:
+
+* ``evovla``: BC warm start, then DualValuePPO with the full shaping (SAR + POE + LHM);
+* ``bc_ppo``: BC warm start, then PPO on the extrinsic reward only (the "OpenVLA-OFT" row: the
+  same backbone without our shaping);
+* ``ppo``: PPO from scratch on the extrinsic reward (no demonstrations).
+
+``ablations`` (``no_hard_negatives``, ``no_smoothing``, ``no_memory``, ``no_poe``) apply to
+``evovla`` (see :class:`~evovla_sb3.rewards.shaping.ShapingConfig`).
+
+Example ``train.toml``::
+
+    task = "stack"
+    total_steps = 20000
+    ablations = ["no_memory"]
+    [ppo]
+    learning_rate = 3e-4
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import numbers
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from evovla_sb3.envs import TASKS
+from evovla_sb3.errors import EvoVLAError
+from evovla_sb3.rewards.shaping import ABLATIONS
+
+__all__ = ["BASELINES", "ConfigError", "PPOSettings", "TrainConfig", "load_config"]
+
+BASELINES = ("evovla", "bc_ppo", "ppo")
+
+
+class ConfigError(EvoVLAError, ValueError):
+    """A training config with an unknown key, a wrong type or an out-of-range value."""
+
+
+@dataclass
+class PPOSettings:
+    """PPO hyperparameters (paper Table 7 where it gives them).
+
+    Attributes:
+        learning_rate: Adam step size, (0, 1) (paper 3e-4).
+        n_steps: rollout length per env, int >= 8.
+        batch_size: minibatch size, int >= 8 (paper 256).
+        n_epochs: optimization epochs per rollout, int >= 1.
+        gamma: discount in (0, 1] (paper 0.995).
+        gae_lambda: GAE lambda in [0, 1] (paper 0.95).
+        clip_range: PPO clip in (0, 1) (paper 0.2).
+        ent_coef: entropy weight >= 0 (paper 0.01).
+        vf_coef: value-loss weight >= 0.
+        max_grad_norm: gradient clip > 0 (paper 0.5).
+        rho: intrinsic weight in the advantage, [0, 1] (paper 0.6; evovla only).
+    """
+
+    learning_rate: float = 3e-4
+    n_steps: int = 128
+    batch_size: int = 256
+    n_epochs: int = 4
+    gamma: float = 0.995
+    gae_lambda: float = 0.95
+    clip_range: float = 0.2
+    ent_coef: float = 0.01
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    rho: float = 0.6
+
+
+# (low, high, low inclusive, high inclusive) for each numeric field
+_PPO_RANGES = {
+    "learning_rate": (0, 1, False, False),
+    "gamma": (0, 1, False, True),
+    "gae_lambda": (0, 1, True, True),
+    "clip_range": (0, 1, False, False),
+    "ent_coef": (0, math.inf, True, False),
+    "vf_coef": (0, math.inf, True, False),
+    "max_grad_norm": (0, math.inf, False, False),
+    "rho": (0, 1, True, True),
+}
+_PPO_INTS = {"n_steps": 8, "batch_size": 8, "n_epochs": 1}
+
+
+@dataclass
+class TrainConfig:
+    """What ``evovla train`` runs. Defaults are the embedded main job (Stack, ~20 min on 2 cores).
+
+    Attributes:
+        task: CLI task name (stack, jujube_cup, block_bridge).
+        baseline: one of :data:`BASELINES`.
+        total_steps: PPO environment steps (all envs together), int >= 0.
+        seed: seeds demos, evaluator, BC, PPO and evaluation, int >= 0.
+        n_envs: parallel envs (DummyVecEnv), int >= 1.
+        image_size: camera resolution for training, int in [16, 256].
+        demos: scripted demonstrations collected for BC and calibration, int >= 1.
+        calibrate_epochs: compact-evaluator training epochs, int >= 1.
+        bc_epochs: behaviour-cloning epochs, int >= 0 (0 skips BC).
+        bc_log_std: Gaussian log-std set after BC, in [-5, 1] (DESIGN: about -2).
+        critic_warmup_epochs: value-head regression epochs after BC, int >= 0.
+        eval_episodes: final evaluation episodes, int >= 1 (held-out seeds).
+        eval_every: PPO steps between periodic evaluations, int >= 0 (0: only at the end).
+        periodic_eval_episodes: episodes per periodic evaluation, int >= 1.
+        checkpoint_every: PPO steps between checkpoint bundles, int >= 0 (0: only at the end).
+        max_episode_steps: episode cap override for training and evaluation envs, int >= 8, or
+            None for the task's cap (400; 800 for block_bridge). For smoke tests; the paper's
+            numbers use the task caps.
+        near_miss_episodes: near-miss episodes per perturbation kind for calibration, int >= 0.
+        demos_dir: an existing demonstration folder of the task to use instead of collecting
+            ``demos`` into the cache (None: collect; all of its demos are used).
+        ablations: names from ``ABLATIONS`` applied to the shaping.
+        backbone: policy image backbone name (see ``evovla_sb3.policies``).
+        features_dim: width of the policy's fused trunk, int in [8, 4096].
+        device: torch device for the policy, world models and memory ("cpu", "cuda", "auto").
+        ppo: :class:`PPOSettings`.
+    """
+
+    task: str = "stack"
+    baseline: str = "evovla"
+    # sized for <= 20 min on 2 CPU cores (measured: ~75 PPO steps/s with the full shaping at
+    # 64 px and 4 envs; a failed 400-step evaluation batch of 4 episodes takes ~20 s)
+    total_steps: int = 24576
+    seed: int = 0
+    n_envs: int = 4
+    image_size: int = 64
+    demos: int = 20
+    calibrate_epochs: int = 6
+    bc_epochs: int = 20
+    bc_log_std: float = -2.0
+    critic_warmup_epochs: int = 3
+    eval_episodes: int = 32
+    eval_every: int = 4096
+    periodic_eval_episodes: int = 4
+    checkpoint_every: int = 4096
+    max_episode_steps: int | None = None
+    near_miss_episodes: int = 4
+    demos_dir: str | None = None
+    ablations: list[str] = field(default_factory=list)
+    backbone: str = "cnn"
+    features_dim: int = 256
+    device: str = "cpu"
+    ppo: PPOSettings = field(default_factory=PPOSettings)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+_INTS = {
+    "total_steps": (0, None),
+    "seed": (0, None),
+    "n_envs": (1, 64),
+    "image_size": (16, 256),
+    "demos": (1, None),
+    "calibrate_epochs": (1, None),
+    "bc_epochs": (0, None),
+    "critic_warmup_epochs": (0, None),
+    "eval_episodes": (1, None),
+    "eval_every": (0, None),
+    "periodic_eval_episodes": (1, None),
+    "checkpoint_every": (0, None),
+    "near_miss_episodes": (0, None),
+    "features_dim": (8, 4096),
+}
+
+
+def _where(source: str | None, key: str) -> str:
+    return f"{source}: {key}" if source else key
+
+
+def _check_int(value, key, low, high, source):
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise ConfigError(f"{_where(source, key)} = {value!r} must be an integer")
+    if value < low or (high is not None and value > high):
+        rng = f">= {low}" if high is None else f"in [{low}, {high}]"
+        raise ConfigError(f"{_where(source, key)} = {value} is out of range: must be {rng}")
+    return int(value)
+
+
+def _check_real(value, key, spec, source):
+    low, high, low_in, high_in = spec
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
+        raise ConfigError(f"{_where(source, key)} = {value!r} must be a finite number")
+    ok_low = value >= low if low_in else value > low
+    ok_high = value <= high if high_in else value < high
+    if not (ok_low and ok_high):
+        lo, hi = ("[" if low_in else "(") + str(low), str(high) + ("]" if high_in else ")")
+        raise ConfigError(f"{_where(source, key)} = {value} is out of range: must be in {lo}, {hi}")
+    return float(value)
+
+
+def _ppo(data: Any, source: str | None) -> PPOSettings:
+    if not isinstance(data, dict):
+        raise ConfigError(f"{_where(source, 'ppo')} must be a table of PPO settings")
+    known = {f.name for f in dataclasses.fields(PPOSettings)}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ConfigError(
+            f"{_where(source, 'ppo')}: unknown key(s) {unknown}; valid keys: {sorted(known)}"
+        )
+    out = {}
+    for key, value in data.items():
+        name = f"ppo.{key}"
+        if key in _PPO_INTS:
+            out[key] = _check_int(value, name, _PPO_INTS[key], None, source)
+        else:
+            out[key] = _check_real(value, name, _PPO_RANGES[key], source)
+    return PPOSettings(**out)
+
+
+def config_from_dict(data: dict, source: str | None = None) -> TrainConfig:
+    """Validate ``data`` (as read from a file or built in code) into a :class:`TrainConfig`."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source or 'config'} must hold a table of settings at its top level")
+    known = {f.name for f in dataclasses.fields(TrainConfig)}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ConfigError(
+            f"{source or 'config'}: unknown key(s) {unknown}; valid keys: {sorted(known)}"
+        )
+    out: dict[str, Any] = {}
+    for key, value in data.items():
+        if key in _INTS:
+            out[key] = _check_int(value, key, *_INTS[key], source)
+        elif key == "bc_log_std":
+            out[key] = _check_real(value, key, (-5, 1, True, True), source)
+        elif key == "ppo":
+            out[key] = _ppo(value, source)
+        elif key == "task":
+            if value not in TASKS:
+                raise ConfigError(
+                    f"{_where(source, 'task')} = {value!r} is not a task; choose one of "
+                    f"{', '.join(TASKS)}"
+                )
+            out[key] = value
+        elif key == "baseline":
+            if value not in BASELINES:
+                raise ConfigError(
+                    f"{_where(source, 'baseline')} = {value!r}; choose one of "
+                    f"{', '.join(BASELINES)}"
+                )
+            out[key] = value
+        elif key == "ablations":
+            if not isinstance(value, list) or any(v not in ABLATIONS for v in value):
+                raise ConfigError(
+                    f"{_where(source, 'ablations')} = {value!r} must be a list of names from "
+                    f"{', '.join(ABLATIONS)}"
+                )
+            out[key] = list(value)
+        elif key == "max_episode_steps":
+            out[key] = None if value is None else _check_int(value, key, 8, None, source)
+        elif key == "demos_dir":
+            if value is not None and (not isinstance(value, str) or not value):
+                raise ConfigError(
+                    f"{_where(source, key)} = {value!r} must be a folder path (or left out)"
+                )
+            out[key] = value
+        elif key in ("backbone", "device"):
+            if not isinstance(value, str) or not value:
+                raise ConfigError(f"{_where(source, key)} = {value!r} must be a non-empty string")
+            out[key] = value
+    cfg = TrainConfig(**out)
+    if cfg.ablations and cfg.baseline != "evovla":
+        raise ConfigError(
+            f"{_where(source, 'ablations')} apply to baseline 'evovla' only (got baseline "
+            f"{cfg.baseline!r}); remove them or set baseline = 'evovla'"
+        )
+    return cfg
+
+
+def load_config(path: str | Path) -> TrainConfig:
+    """Read a TOML (``.toml``) or JSON (``.json``) training config, validated."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file {path} does not exist; pass --config with a .toml/.json")
+    text = path.read_text()
+    try:
+        if path.suffix == ".toml":
+            try:
+                import tomllib
+            except ImportError as exc:  # Python 3.10
+                raise ConfigError(f"{path}: TOML configs need Python 3.11+; use JSON") from exc
+            data = tomllib.loads(text)
+        elif path.suffix == ".json":
+            data = json.loads(text)
+        else:
+            raise ConfigError(f"{path}: unknown config format {path.suffix!r}; use .toml or .json")
+    except (ValueError, TypeError) as exc:
+        if isinstance(exc, ConfigError):
+            raise
+        raise ConfigError(f"{path} cannot be parsed: {exc}") from exc
+    return config_from_dict(data, str(path))

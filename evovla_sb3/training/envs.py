@@ -1,0 +1,76 @@
+"""The env stack a trained policy acts in, built the same way for training, evaluation, resume.
+
+One sub-env is ``NormalizeAction(NormalizeProprio(make_env(task, obs_mode="pixels")))``: the
+policy sees pixels and normalized proprio (never the privileged ``state``) and acts in the
+demos' normalized action space. ``n`` of them go into a DummyVecEnv (all torch models stay in
+the main process, DESIGN section 10); the ``evovla`` baseline adds ``VecEvoVLAReward`` on it
+(the shaping keys and ``r_e`` / ``r_i`` in the infos; it needs the DummyVecEnv directly below
+it, for its simulator-reading pose providers); SB3's ``VecMonitor`` goes on top (episode length,
+return of the reward PPO sees, and ``is_success``). The baselines get no shaping.
+"""
+
+from __future__ import annotations
+
+from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
+
+from evovla_sb3.data.stats import NormalizeAction, NormalizeProprio
+from evovla_sb3.envs import make_env, task_class
+from evovla_sb3.rewards.shaping import ShapingConfig
+
+__all__ = ["TRAIN_SEED_OFFSET", "make_policy_env", "make_venv", "shaping_config_for"]
+
+#: training envs reset from seeds ``seed + TRAIN_SEED_OFFSET + i`` (apart from demos and evals)
+TRAIN_SEED_OFFSET = 500_000
+
+
+def make_policy_env(task: str, image_size: int, stats: dict, max_episode_steps: int | None = None):
+    """One env as the policy sees it: pixels + normalized proprio, normalized actions.
+
+    ``max_episode_steps`` overrides the task's episode cap (None keeps it).
+    """
+    cap = {} if max_episode_steps is None else {"max_episode_steps": int(max_episode_steps)}
+    env = make_env(task, obs_mode="pixels", image_size=image_size, **cap)
+    return NormalizeAction(NormalizeProprio(env, stats=stats), stats=stats)
+
+
+def shaping_config_for(config) -> ShapingConfig | None:
+    """The run's ShapingConfig (None for the baselines without shaping)."""
+    if config.baseline != "evovla":
+        return None
+    return ShapingConfig.ablation(
+        *config.ablations, rho=config.ppo.rho, seed=config.seed, device=config.device
+    )
+
+
+def make_venv(
+    task: str,
+    n_envs: int,
+    image_size: int,
+    stats: dict,
+    shaping_config: ShapingConfig | None = None,
+    evaluator=None,
+    dictionary=None,
+    max_episode_steps: int | None = None,
+):
+    """``n_envs`` policy envs in a DummyVecEnv (+ VecEvoVLAReward with shaping) + VecMonitor."""
+    venv = DummyVecEnv(
+        [lambda: make_policy_env(task, image_size, stats, max_episode_steps)] * n_envs
+    )
+    if shaping_config is not None:
+        from evovla_sb3.wrappers.vec import VecEvoVLAReward
+
+        # directly on the DummyVecEnv: its pose providers read each sub-env's simulator
+        venv = VecEvoVLAReward(
+            venv, evaluator, dictionary, shaping_config, instruction=task_class(task).instruction
+        )
+    return VecMonitor(venv, info_keywords=("is_success",))
+
+
+def shaping_of(venv):
+    """The EvoVLAShaping inside a venv stack (None when it has no VecEvoVLAReward)."""
+    layer = venv
+    while layer is not None:
+        if hasattr(layer, "shaping"):
+            return layer.shaping
+        layer = getattr(layer, "venv", None)
+    return None

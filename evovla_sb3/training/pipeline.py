@@ -1,0 +1,555 @@
+"""``evovla train`` end to end: validate, prepare (cached), BC warm start, PPO, evaluate, report.
+
+Phases, each timed into the report:
+
+1. **validate** everything before any work (:func:`validate_run`): the config, the backbone,
+   a ``demos_dir``, the output folder, and on ``--resume`` the latest bundle's task and policy
+   shape. A problem raises a typed error (the CLI exits 2 with its message).
+2. **prepare** what is missing into the cache (:func:`prepare`), each reused by the next run:
+   demonstrations (``config.demos`` at the config's image size), the stage dictionary (offline
+   discovery from them), the compact evaluator (``config.calibrate_epochs``), and the IoU map
+   from discovered to ground-truth stages (evaluation only: it serves the HR metric).
+3. **BC** (not for ``ppo``): replay the demos through the shaping, L1 on normalized action
+   chunks, log-std to ``bc_log_std``, critic warm-up (:mod:`evovla_sb3.training.bc`); then a
+   BC-only evaluation and a first bundle at step 0.
+4. **PPO**: DualValuePPO (evovla) or SB3 PPO (baselines) on ``n_envs`` DummyVecEnv envs,
+   periodic evaluation and bundles (:class:`~evovla_sb3.training.callbacks.TrainCallback`),
+   TensorBoard logs in ``out/tb``.
+5. **eval**: ``eval_episodes`` held-out seeds; the final bundle in ``out/final``; the report.
+
+``--resume`` continues from the latest bundle in ``out/checkpoints``: model, optimizer, step
+count, shaping states, RNG states and the history continue; episodes in progress restart.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+from rich.console import Console
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TextColumn,
+    TimeElapsedColumn,
+)
+
+from evovla_sb3.errors import EvoVLAError
+from evovla_sb3.evaluation.checkpoint import EVAL_SEED_OFFSET, evaluate_model
+from evovla_sb3.training.bundle import (
+    Bundle,
+    check_compatible,
+    clean_partial,
+    copy_shaping_weights,
+    latest_bundle,
+    load_bundle,
+    prune_bundles,
+    restore_rng,
+    restore_shaping,
+    save_bundle,
+)
+from evovla_sb3.training.config import TrainConfig
+from evovla_sb3.training.envs import TRAIN_SEED_OFFSET, make_venv, shaping_config_for, shaping_of
+from evovla_sb3.training.report import build_report, new_history, write_figures, write_report
+
+__all__ = ["DEVICES", "TrainInputError", "cache_root", "prepare", "run_training", "validate_run"]
+
+DEVICES = ("cpu", "cuda", "auto")
+CHUNK_SIZE = 8  # DESIGN section 6 / paper Table 7
+KEEP_BUNDLES = 3  # periodic bundles kept in out/checkpoints (the oldest are deleted)
+
+
+class TrainInputError(EvoVLAError, ValueError):
+    """Inputs of ``evovla train`` that do not fit together (checked before any work)."""
+
+
+def cache_root(cache: str | Path | None = None) -> Path:
+    """``cache``, else ``$EVOVLA_CACHE``, else ``~/.cache/evovla``."""
+    import os
+
+    if cache is not None:
+        return Path(cache)
+    return Path(os.environ.get("EVOVLA_CACHE") or Path.home() / ".cache" / "evovla")
+
+
+@dataclass
+class Prepared:
+    """What the prepare phase gives the rest: demos folder, dictionary, evaluator, HR map."""
+
+    demos_dir: Path
+    dictionary: object
+    evaluator: object
+    stage_map: dict[int, int] | None
+    stage_map_source: str
+
+
+# ------------------------------------------------------------------------------ validation
+def validate_run(config: TrainConfig, out: Path, resume: bool) -> Bundle | None:
+    """Check the whole request before any work; returns the bundle to resume from (or None)."""
+    from evovla_sb3.policies import BACKBONES
+
+    if config.backbone not in BACKBONES:
+        raise TrainInputError(
+            f"backbone = {config.backbone!r} is not a registered backbone; choose one of "
+            f"{', '.join(sorted(BACKBONES))}"
+        )
+    if config.device not in DEVICES:
+        raise TrainInputError(f"device = {config.device!r}; choose one of {', '.join(DEVICES)}")
+    if config.demos_dir is not None:
+        from evovla_sb3.data.demos import read_manifest
+
+        manifest = read_manifest(config.demos_dir)  # DemosError: missing / unfinished
+        if manifest.task != config.task:
+            raise TrainInputError(
+                f"demos_dir {config.demos_dir} holds demonstrations of {manifest.task!r}, not "
+                f"{config.task!r}; pass another folder or --task {manifest.task}"
+            )
+    if out.exists() and not out.is_dir():
+        raise TrainInputError(f"--out {out} is a file; pass a folder")
+    checkpoints = out / "checkpoints"
+    latest = latest_bundle(checkpoints)
+    if resume:
+        if latest is None:
+            raise TrainInputError(
+                f"--resume: {checkpoints} holds no complete checkpoint bundle; start the run "
+                "without --resume"
+            )
+        bundle = load_bundle(latest)
+        check_compatible(bundle, config)
+        return bundle
+    if latest is not None:
+        raise TrainInputError(
+            f"--out {out} already holds a run (checkpoint {latest.name}); pass --resume to "
+            "continue it or choose another --out"
+        )
+    return None
+
+
+# ------------------------------------------------------------------------------ prepare
+def _demo_key(config: TrainConfig) -> str:
+    if config.demos_dir is not None:
+        digest = hashlib.sha1(str(Path(config.demos_dir).resolve()).encode()).hexdigest()[:10]
+        return f"custom-{digest}"
+    return f"demos-n{config.demos}-s{config.seed}-px{config.image_size}"
+
+
+def prepare(config: TrainConfig, cache: Path, console: Console, phases: dict) -> Prepared:
+    """Demos, dictionary, evaluator and HR stage map for ``config``, from the cache or made."""
+    from evovla_sb3.data.collect import collect_demos
+    from evovla_sb3.data.demos import load_demos, read_manifest
+    from evovla_sb3.rewards.calibration import CalibrationConfig, calibrate
+    from evovla_sb3.rewards.compact import CompactEvaluator, dictionary_fingerprint
+    from evovla_sb3.stages.dictionary import load_dictionary
+    from evovla_sb3.stages.pipeline import discover_folder, recall_folder
+
+    folder = cache / config.task
+    folder.mkdir(parents=True, exist_ok=True)
+    key = _demo_key(config)
+    t0 = time.perf_counter()
+    if config.demos_dir is not None:
+        demos_dir = Path(config.demos_dir)
+    else:
+        demos_dir = folder / key
+        collect_demos(
+            config.task,
+            config.demos,
+            demos_dir,
+            seed=config.seed,
+            image_size=config.image_size,
+            console=console,
+        )
+    manifest = read_manifest(demos_dir)
+    phases["prepare_demos"] += time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    dict_file = folder / f"{key}.dictionary.json"
+    if dict_file.is_file():
+        dictionary = load_dictionary(dict_file)
+    else:
+        dictionary = discover_folder(config.task, demos_dir)
+        dictionary.save(dict_file)
+    map_file = folder / f"{key}.stage_map.json"
+    if map_file.is_file():
+        saved = json.loads(map_file.read_text())
+        stage_map, source = saved["stage_map"], saved["source"]
+    else:
+        try:  # evaluation only: the IoU map serves the HR metric, never training
+            result = recall_folder(config.task, dictionary, demos_dir)
+            stage_map, source = {str(k): v for k, v in result.stage_map.items()}, "iou"
+        except EvoVLAError:
+            stage_map, source = None, "identity (no ground truth in the demos folder)"
+        map_file.write_text(json.dumps({"stage_map": stage_map, "source": source}) + "\n")
+    phases["prepare_dictionary"] += time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    hard = "no_hard_negatives" not in config.ablations
+    ev_file = folder / (
+        f"{key}.evaluator-e{config.calibrate_epochs}-nm{config.near_miss_episodes}"
+        f"{'' if hard else '-nohn'}.pt"
+    )
+    evaluator = None
+    if ev_file.is_file():
+        evaluator = CompactEvaluator.load(ev_file)
+        if evaluator.fingerprint != dictionary_fingerprint(dictionary):
+            evaluator = None  # calibrated for another dictionary: recalibrate
+    if evaluator is None:
+        cal = CalibrationConfig(
+            epochs=config.calibrate_epochs,
+            seed=config.seed,
+            hard_negatives=hard,
+            near_miss_episodes=config.near_miss_episodes,
+        )
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", category=UserWarning, module=r"minari(\.|$)")
+            demos = load_demos(demos_dir)
+        with _progress(console) as progress:
+            evaluator, _ = calibrate(
+                config.task, demos, dictionary, cal, manifest.image_size, progress
+            )
+        evaluator.save(ev_file)
+    phases["prepare_evaluator"] += time.perf_counter() - t0
+    stage_map = None if stage_map is None else {int(k): int(v) for k, v in stage_map.items()}
+    return Prepared(demos_dir, dictionary, evaluator, stage_map, source)
+
+
+def _progress(console: Console, *extra) -> Progress:
+    columns = (
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        *extra,
+        TimeElapsedColumn(),
+    )
+    return Progress(*columns, console=console)
+
+
+# ------------------------------------------------------------------------------ the run
+class _Run:
+    """State shared by the phases of one run (kept small: the steps are in run_training)."""
+
+    def __init__(self, config, out, console, history, prepared, stats, shaping_config):
+        self.config, self.out, self.console = config, out, console
+        self.history, self.prepared, self.stats = history, prepared, stats
+        self.shaping_config = shaping_config
+        self.model = self.venv = self.eval_venv = None
+        self.progress = None  # the live progress display, when one is up (rich allows one)
+        self.eval_seed = config.seed + EVAL_SEED_OFFSET
+
+    def meta(self) -> dict:
+        p = self.prepared
+        return {
+            "hr_stage_map": None
+            if p.stage_map is None
+            else {str(k): v for k, v in p.stage_map.items()},
+            "hr_stage_map_source": p.stage_map_source,
+            "demos_dir": str(p.demos_dir) if p.demos_dir is not None else None,
+        }
+
+    def checkpoint(self, folder: Path | None = None) -> Path:
+        step = int(self.model.num_timesteps)
+        periodic = folder is None
+        folder = folder or self.out / "checkpoints" / f"step_{step:08d}"
+        path = save_bundle(
+            folder,
+            model=self.model,
+            config=self.config,
+            shaping_config=self.shaping_config,
+            dictionary=self.prepared.dictionary,
+            evaluator=self.prepared.evaluator,
+            stats=self.stats,
+            shaping=shaping_of(self.venv),
+            history=self.history,
+            extra=self.meta(),
+        )
+        if periodic:
+            prune_bundles(self.out / "checkpoints", KEEP_BUNDLES)
+        return path
+
+    def evaluate(self, episodes: int, label: str) -> dict:
+        from evovla_sb3.rewards.sar import SARConfig
+
+        if self.eval_venv is None:
+            cfg = self.config
+            self.eval_venv = make_venv(
+                cfg.task,
+                min(cfg.n_envs, max(episodes, cfg.periodic_eval_episodes)),
+                cfg.image_size,
+                self.stats,
+                self.shaping_config,
+                self.prepared.evaluator,
+                self.prepared.dictionary,
+                cfg.max_episode_steps,
+            )
+        train_shaping = shaping_of(self.venv)
+        if train_shaping is not None:  # the eval shaping starts from the training weights
+            copy_shaping_weights(train_shaping, shaping_of(self.eval_venv))
+        probe = None
+        if self.shaping_config is None:
+            probe = (self.prepared.evaluator, self.prepared.dictionary, SARConfig())
+        own = self.progress is None
+        progress = _progress(self.console, TextColumn("SR {task.fields[sr]}")) if own else None
+        if own:
+            progress.start()
+        else:
+            progress = self.progress
+        bar = progress.add_task(f"eval {label}", total=episodes, sr="-", rate=0.0)
+
+        def tick(res):
+            progress.update(bar, advance=1, sr=f"{res.success_rate:.0%}")
+
+        try:
+            result = evaluate_model(
+                self.model,
+                self.eval_venv,
+                episodes,
+                self.eval_seed,
+                self.prepared.stage_map,
+                probe=probe,
+                on_episode=tick,
+            )
+        finally:
+            if own:
+                progress.stop()
+            else:
+                progress.remove_task(bar)
+        out = {"step": int(self.model.num_timesteps), "label": label, **result.to_json()}
+        out["hr_stage_map"] = self.prepared.stage_map_source
+        return out
+
+
+def _build_model(config: TrainConfig, venv, out: Path):
+    from stable_baselines3 import PPO
+
+    from evovla_sb3.algos import DualValuePPO
+    from evovla_sb3.policies import EvoVLAPolicy
+
+    p = config.ppo
+    kwargs = dict(
+        learning_rate=p.learning_rate,
+        n_steps=p.n_steps,
+        batch_size=p.batch_size,
+        n_epochs=p.n_epochs,
+        gamma=p.gamma,
+        gae_lambda=p.gae_lambda,
+        clip_range=p.clip_range,
+        ent_coef=p.ent_coef,
+        vf_coef=p.vf_coef,
+        max_grad_norm=p.max_grad_norm,
+        seed=config.seed,
+        device=config.device,
+        tensorboard_log=str(out / "tb"),
+        policy_kwargs=dict(
+            backbone=config.backbone, chunk_size=CHUNK_SIZE, features_dim=config.features_dim
+        ),
+        verbose=0,
+    )
+    if config.baseline == "evovla":
+        return DualValuePPO(EvoVLAPolicy, venv, rho=p.rho, **kwargs)
+    return PPO(EvoVLAPolicy, venv, **kwargs)
+
+
+def _warm_start(run: _Run, console: Console) -> None:
+    """BC on the replayed demos, log-std, critic warm-up (history["bc"] gets the losses)."""
+    from evovla_sb3.data.demos import load_demos
+    from evovla_sb3.data.stats import Normalizer
+    from evovla_sb3.envs import task_class
+    from evovla_sb3.rewards.shaping import EvoVLAShaping
+    from evovla_sb3.training import bc
+
+    config, policy = run.config, run.model.policy
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", category=UserWarning, module=r"minari(\.|$)")
+        demos = load_demos(run.prepared.demos_dir)
+    cls = task_class(config.task)
+    replay_shaping = None
+    if run.shaping_config is not None:
+        import dataclasses
+
+        cfg = run.shaping_config
+        if cfg.poe is not None:  # as VecEvoVLAReward sets it
+            cfg = dataclasses.replace(cfg, poe=dataclasses.replace(cfg.poe, action_dim=7))
+        replay_shaping = EvoVLAShaping(
+            run.prepared.evaluator, run.prepared.dictionary, 1, cfg, cls.instruction
+        )
+    steps = sum(len(d) for d in demos)
+    batches = -(-steps // 64) * config.bc_epochs
+    with _progress(console) as progress:
+        replay_bar = progress.add_task("BC replay (demo steps)", total=steps)
+        data = bc.replay_demos(
+            demos,
+            Normalizer(run.stats),
+            policy.chunk_size,
+            config.ppo.gamma,
+            replay_shaping,
+            cls.object_names,
+            (progress, replay_bar),
+        )
+        if replay_shaping is not None:  # the world models and memory keep what they learned
+            copy_shaping_weights(replay_shaping, shaping_of(run.venv))
+        bc_bar = progress.add_task("BC (minibatches)", total=batches)
+        before = bc.bc_l1(policy, data)
+        losses = bc.behaviour_clone(
+            policy, data, config.bc_epochs, seed=config.seed, progress=(progress, bc_bar)
+        )
+    bc.set_log_std(policy, config.bc_log_std)
+    critic = bc.warm_up_critics(
+        policy,
+        data,
+        config.critic_warmup_epochs,
+        dual=config.baseline == "evovla",
+        seed=config.seed,
+    )
+    run.history["bc"].update(
+        samples=len(data), l1_before=before, losses=losses, critic=critic, demos=len(demos)
+    )
+
+
+def run_training(
+    config: TrainConfig,
+    out: str | Path,
+    cache: str | Path | None = None,
+    resume: bool = False,
+    console: Console | None = None,
+) -> dict:
+    """Run ``evovla train``; returns the report (also written to ``out/report.json``).
+
+    Raises (before any work): ConfigError, TrainInputError, BundleError, DemosError.
+    """
+    import torch as th
+
+    console = console or Console(stderr=True)
+    out, cache = Path(out), cache_root(cache)
+    bundle = validate_run(config, out, resume)
+    out.mkdir(parents=True, exist_ok=True)
+    clean_partial(out / "checkpoints")
+    if bundle is not None:
+        history = bundle.history
+        stats = bundle.stats
+        shaping_config = bundle.shaping_config
+        stage_map = {int(k): int(v) for k, v in (bundle.meta.get("hr_stage_map") or {}).items()}
+        demos_dir = bundle.meta.get("demos_dir")
+        prepared = Prepared(
+            Path(demos_dir) if demos_dir else None,
+            bundle.load_dictionary(),
+            bundle.load_evaluator(config.device if config.device != "auto" else "cpu"),
+            stage_map or None,
+            bundle.meta.get("hr_stage_map_source", "identity"),
+        )
+        console.print(f"resuming from {bundle.path} (step {bundle.step})", highlight=False)
+    else:
+        from evovla_sb3.data.stats import load_task_stats
+
+        history = new_history()
+        stats = load_task_stats(config.task)
+        shaping_config = shaping_config_for(config)
+        prepared = prepare(config, cache, console, history["phases"])
+    run = _Run(config, out, console, history, prepared, stats, shaping_config)
+    phases = history["phases"]
+    run.venv = make_venv(
+        config.task,
+        config.n_envs,
+        config.image_size,
+        stats,
+        shaping_config,
+        prepared.evaluator,
+        prepared.dictionary,
+        config.max_episode_steps,
+    )
+    try:
+        if bundle is not None:
+            run.model = bundle.load_model(env=run.venv, device=config.device)
+            run.model.tensorboard_log = str(out / "tb")
+            restore_shaping(shaping_of(run.venv), bundle.shaping_state(), episodes=True)
+            restore_rng(bundle.rng_state())
+            run.venv.seed(config.seed + TRAIN_SEED_OFFSET + run.model.num_timesteps)
+        else:
+            run.model = _build_model(config, run.venv, out)
+            run.venv.seed(config.seed + TRAIN_SEED_OFFSET)
+            t0 = time.perf_counter()
+            if config.baseline != "ppo" and config.bc_epochs > 0:
+                _warm_start(run, console)
+            phases["bc"] += time.perf_counter() - t0
+            t0 = time.perf_counter()
+            label = "BC only" if config.baseline != "ppo" else "initial"
+            first = run.evaluate(config.periodic_eval_episodes, label)
+            phases["eval"] += time.perf_counter() - t0
+            history["evals"].append(first)
+            if config.baseline != "ppo" and config.bc_epochs > 0:
+                history["bc"]["bc_only"] = first
+            run.checkpoint()
+        _learn(run, bundle is not None)
+        t0 = time.perf_counter()
+        final = run.evaluate(config.eval_episodes, "final")
+        phases["eval"] += time.perf_counter() - t0
+        history["final"] = final
+        history["resumed"] = bool(history.get("resumed")) or bundle is not None
+        final_bundle = out / "final"
+        report = build_report(
+            history,
+            final,
+            config.to_dict(),
+            run.model.num_timesteps,
+            {
+                "final_bundle": str(final_bundle),
+                "resumed": history["resumed"],
+                "torch_threads": th.get_num_threads(),
+            },
+        )
+        report["figures"] = [str(p) for p in write_figures(report, out)]
+        write_report(report, out)
+        run.checkpoint(final_bundle)
+    finally:
+        run.venv.close()
+        if run.eval_venv is not None:
+            run.eval_venv.close()
+    return report
+
+
+def _learn(run: _Run, resumed: bool) -> None:
+    from evovla_sb3.training.callbacks import TrainCallback
+
+    config, model, phases = run.config, run.model, run.history["phases"]
+    remaining = config.total_steps - int(model.num_timesteps)
+    if remaining <= 0:
+        return
+    eval_time = {"s": 0.0}
+
+    def periodic() -> dict:
+        result = run.evaluate(config.periodic_eval_episodes, f"step {model.num_timesteps}")
+        run.history["evals"].append(result)
+        return result
+
+    def add_time(name: str, seconds: float) -> None:
+        phases[name] += seconds
+        eval_time["s"] += seconds
+
+    rate = TextColumn("{task.fields[rate]:.1f} steps/s")
+    with _progress(run.console, TextColumn("SR {task.fields[sr]}"), rate) as progress:
+        bar = progress.add_task(
+            "PPO", total=config.total_steps, completed=model.num_timesteps, sr="-", rate=0.0
+        )
+        run.progress = progress
+        callback = TrainCallback(
+            run.history,
+            periodic,
+            run.checkpoint,
+            config.eval_every,
+            config.checkpoint_every,
+            (progress, bar),
+            add_time,
+        )
+        t0 = time.perf_counter()
+        model.learn(
+            remaining,
+            callback=callback,
+            reset_num_timesteps=not resumed,
+            tb_log_name=config.baseline,
+        )
+        run.progress = None
+        phases["ppo"] += time.perf_counter() - t0 - eval_time["s"]
+    run.checkpoint()  # the last step count, for a resume killed during the final evaluation

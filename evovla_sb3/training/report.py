@@ -1,0 +1,187 @@
+"""The training report: ``out/report.json`` and its figures (matplotlib, Agg backend).
+
+The history a run accumulates (and every checkpoint bundle carries, so a resumed run reports
+its whole curve) is a plain JSON dict::
+
+    {"evals":    [{"step", "success_rate", "hr", "hr_above_theta", "episodes", ...}, ...],
+     "rollouts": [{"step", "reward_extrinsic", "reward_stage", ...}, ...],   # means per rollout
+     "phases":   {"prepare_demos": s, "prepare_dictionary": s, "prepare_evaluator": s,
+                  "bc": s, "ppo": s, "eval": s},
+     "bc":       {"losses": [...], "critic": {...}, "bc_only": {eval json}}}
+
+:func:`build_report` adds the final evaluation (SR with its 95% Wilson interval, HR), the
+BC-only SR and the sample efficiency: environment steps to 50% SR from the periodic
+evaluations, censored ("not reached by N") when no evaluation reached it (DESIGN section 7).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+from evovla_sb3.evaluation.checkpoint import wilson
+
+__all__ = ["build_report", "new_history", "sample_efficiency", "write_figures", "write_report"]
+
+SR_TARGET = 0.5
+PHASES = ("prepare_demos", "prepare_dictionary", "prepare_evaluator", "bc", "ppo", "eval")
+
+
+def new_history() -> dict:
+    return {"evals": [], "rollouts": [], "phases": {p: 0.0 for p in PHASES}, "bc": {}}
+
+
+def sample_efficiency(evals: list[dict], total_steps: int, target: float = SR_TARGET) -> dict:
+    """Steps to ``target`` SR: the first periodic evaluation at or above it, else censored.
+
+    >>> sample_efficiency([{"step": 0, "success_rate": 0.2}, {"step": 512, "success_rate": 0.6}],
+    ...                   1024)["steps"]
+    512
+    >>> sample_efficiency([{"step": 0, "success_rate": 0.2}], 1024)["text"]
+    'not reached by 1024'
+    """
+    for e in sorted(evals, key=lambda e: e["step"]):
+        if e["success_rate"] >= target:
+            return {
+                "target_sr": target,
+                "reached": True,
+                "steps": int(e["step"]),
+                "text": f"{int(e['step'])} steps",
+            }
+    return {
+        "target_sr": target,
+        "reached": False,
+        "steps": None,
+        "censored_at": int(total_steps),
+        "text": f"not reached by {int(total_steps)}",
+    }
+
+
+def build_report(history: dict, final: dict, config: dict, step: int, extra: dict) -> dict:
+    """The report dict: config, final SR (95% Wilson interval), HR, BC-only SR, efficiency."""
+    successes = int(sum(final.get("successes", [])))
+    episodes = int(final.get("episodes", 0))
+    bc_only = history.get("bc", {}).get("bc_only")
+    if bc_only is not None:
+        n = bc_only["episodes"]
+        bc_only = {
+            "success_rate": bc_only["success_rate"],
+            "success_rate_ci95": list(wilson(int(sum(bc_only["successes"])), n)),
+            "episodes": n,
+            "hr": bc_only.get("hr"),
+        }
+    return {
+        "task": config["task"],
+        "baseline": config["baseline"],
+        "ablations": config["ablations"],
+        "steps": int(step),
+        "final": {
+            "success_rate": final.get("success_rate", 0.0),
+            "success_rate_ci95": list(wilson(successes, episodes)),
+            "episodes": episodes,
+            "hr": final.get("hr"),
+            "hr_above_theta": final.get("hr_above_theta"),
+            "stage_progress": final.get("stage_progress"),
+            "hr_stage_map": final.get("hr_stage_map"),
+        },
+        "bc_only": bc_only,
+        "sample_efficiency": sample_efficiency(history["evals"], step),
+        "learning_curve": _curve(history["evals"], final, step),
+        "reward_terms": history["rollouts"],
+        "wall_time_s": {k: round(v, 1) for k, v in history["phases"].items()},
+        "wall_time_total_s": round(sum(history["phases"].values()), 1),
+        "bc": {k: v for k, v in history.get("bc", {}).items() if k != "bc_only"},
+        "config": config,
+        **extra,
+    }
+
+
+def _curve(evals: list[dict], final: dict, step: int) -> list[dict]:
+    """Periodic evaluations plus the final one (at the last step), as the learning curve."""
+    rows = [
+        {
+            "step": e["step"],
+            "success_rate": e["success_rate"],
+            "hr": e.get("hr"),
+            "kind": "periodic",
+        }
+        for e in evals
+    ]
+    if final and (not rows or rows[-1]["step"] < step):
+        rows.append(
+            {
+                "step": int(step),
+                "success_rate": final["success_rate"],
+                "hr": final.get("hr"),
+                "kind": "final",
+            }
+        )
+    return rows
+
+
+def _nan(v):
+    return math.nan if v is None else v
+
+
+def write_figures(report: dict, out: str | Path) -> list[Path]:
+    """Learning curve (SR, HR), reward terms per rollout and wall time per phase, as PNGs."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out)
+    written = []
+    curve = report["learning_curve"]
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    steps = [c["step"] for c in curve]
+    ax.plot(steps, [c["success_rate"] for c in curve], "o-", label="success rate")
+    ax.plot(steps, [_nan(c["hr"]) for c in curve], "s--", label="hallucination rate")
+    ax.axhline(SR_TARGET, color="grey", lw=0.8, ls=":")
+    ax.set(xlabel="environment steps", ylabel="fraction", ylim=(-0.02, 1.02))
+    ax.set_title(f"{report['task']} / {report['baseline']}: periodic evaluation")
+    ax.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    written.append(out / "learning_curve.png")
+    fig.savefig(written[-1], dpi=100)
+    plt.close(fig)
+
+    terms = report["reward_terms"]
+    keys = sorted({k for row in terms for k in row if k.startswith("reward_")})
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    for key in keys:
+        ax.plot([r["step"] for r in terms], [_nan(r.get(key)) for r in terms], label=key[7:])
+    ax.set(xlabel="environment steps", ylabel="mean per step", title="reward terms per rollout")
+    if keys:
+        ax.legend(loc="best", fontsize=7)
+    fig.tight_layout()
+    written.append(out / "reward_terms.png")
+    fig.savefig(written[-1], dpi=100)
+    plt.close(fig)
+
+    phases = report["wall_time_s"]
+    fig, ax = plt.subplots(figsize=(6, 3))
+    ax.barh(list(phases), list(phases.values()))
+    ax.set(xlabel="seconds", title=f"wall time per phase (total {report['wall_time_total_s']} s)")
+    fig.tight_layout()
+    written.append(out / "wall_time.png")
+    fig.savefig(written[-1], dpi=100)
+    plt.close(fig)
+    return written
+
+
+def write_report(report: dict, out: str | Path) -> Path:
+    """Write ``out/report.json`` atomically (temp file, then rename)."""
+    path = Path(out) / "report.json"
+    tmp = path.with_name("report.json.tmp")
+    tmp.write_text(json.dumps(report, indent=1, default=_json_default) + "\n")
+    tmp.replace(path)
+    return path
+
+
+def _json_default(value):
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        return str(value)

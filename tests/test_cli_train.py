@@ -1,0 +1,209 @@
+"""`evovla train` end to end on tiny sizes, `evovla eval --policy BUNDLE`, input errors, resume.
+
+One module-scoped run (32x32 images, 2 demos, 64 PPO steps, 40-step episodes) in a temporary
+cache feeds the tests of its outputs; the SIGKILL test reuses the cache (demos, dictionary and
+evaluator are prepared once). Images are 32 px, not 16: Minari stores 16x16 uint8 frames as
+ragged object arrays (measured here), which the demo loaders cannot read back.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from evovla_sb3.cli import app
+from evovla_sb3.training.bundle import latest_bundle, load_bundle
+
+runner = CliRunner()
+
+TINY = {
+    "task": "stack",
+    "total_steps": 64,
+    "n_envs": 2,
+    "image_size": 32,
+    "demos": 2,
+    "calibrate_epochs": 1,
+    "near_miss_episodes": 0,
+    "bc_epochs": 2,
+    "critic_warmup_epochs": 1,
+    "eval_episodes": 2,
+    "eval_every": 32,
+    "periodic_eval_episodes": 2,
+    "checkpoint_every": 32,
+    "max_episode_steps": 40,
+    "features_dim": 32,
+    "ppo": {"n_steps": 16, "batch_size": 16, "n_epochs": 1},
+}
+
+
+def _json_line(result) -> dict:
+    lines = [line for line in result.stdout.splitlines() if line.strip()]
+    return json.loads(lines[-1])
+
+
+def _config(tmp: Path, name: str, **changes) -> Path:
+    path = tmp / f"{name}.json"
+    path.write_text(json.dumps({**TINY, **changes}))
+    return path
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("train")
+    cache, out = tmp / "cache", tmp / "run"
+    args = ["train", "--config", str(_config(tmp, "tiny")), "--out", str(out), "--cache"]
+    result = runner.invoke(app, [*args, str(cache), "--json"])
+    assert result.exit_code == 0, result.output
+    return tmp, cache, out, _json_line(result)
+
+
+def test_train_writes_report_figures_and_bundles(tiny_run):
+    _, cache, out, printed = tiny_run
+    report = json.loads((out / "report.json").read_text())
+    assert report["steps"] >= 64 and printed["steps"] == report["steps"]
+    assert report["final"]["episodes"] == 2
+    lo, hi = report["final"]["success_rate_ci95"]
+    assert 0 <= lo <= report["final"]["success_rate"] <= hi <= 1
+    assert report["bc_only"]["episodes"] == 2  # evaluated right after BC, before PPO
+    assert report["learning_curve"][0]["step"] == 0
+    assert [r["step"] for r in report["reward_terms"]] == [32, 64]
+    assert {"reward_stage", "reward_curiosity", "reward_intrinsic"} <= set(
+        report["reward_terms"][0]
+    )
+    assert set(report["wall_time_s"]) >= {"prepare_demos", "bc", "ppo", "eval"}
+    assert report["sample_efficiency"]["steps"] is not None or (
+        report["sample_efficiency"]["text"] == f"not reached by {report['steps']}"
+    )
+    for name in ("learning_curve.png", "reward_terms.png", "wall_time.png"):
+        assert (out / name).stat().st_size > 1000
+    assert any((out / "tb").rglob("events.out.tfevents.*"))
+    bundle = load_bundle(out / "final")
+    assert bundle.step == report["steps"] and bundle.task == "stack"
+    assert latest_bundle(out / "checkpoints").name == f"step_{report['steps']:08d}"
+    # the cache holds the prepared inputs for the next run
+    assert len(list((cache / "stack").glob("*.evaluator-*.pt"))) == 1
+    assert len(list((cache / "stack").glob("*.dictionary.json"))) == 1
+
+
+def test_eval_with_the_bundle(tiny_run):
+    _, _, out, _ = tiny_run
+    args = ["eval", "--policy", str(out / "final"), "--task", "stack", "--episodes", "2"]
+    result = runner.invoke(app, [*args, "--seed", "3", "--json"])
+    assert result.exit_code == 0, result.output
+    got = _json_line(result)
+    assert got["episodes"] == 2 and got["num_stages"] == 18
+    assert len(got["stage_progress"]) == 18 and all(0 <= p <= 1 for p in got["stage_progress"])
+    assert got["hr_stage_map"] in ("iou", "identity")
+    assert got["hr"] is None or 0 <= got["hr"] <= 1
+    assert got["hr_steps"] == sum(got["episode_lengths"])
+    assert "text" in got["sample_efficiency"]
+    assert all(n <= 40 for n in got["episode_lengths"])  # the bundle's episode cap is rebuilt
+
+
+def test_eval_bundle_of_another_task_exits_2(tiny_run):
+    _, _, out, _ = tiny_run
+    args = ["eval", "--policy", str(out / "final"), "--task", "jujube_cup", "--json"]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 2
+    assert "checkpoint for task 'stack', not 'jujube_cup'" in result.stderr
+    assert result.stdout.strip() == ""
+
+
+@pytest.mark.parametrize(
+    ("changes", "message"),
+    [
+        ({"n_step": 3}, "unknown key(s) ['n_step']"),
+        ({"demos": 0}, "demos = 0 is out of range"),
+        ({"demos_dir": "/nonexistent/demos"}, "does not exist"),
+    ],
+)
+def test_bad_input_exits_2_before_any_work(tmp_path, changes, message):
+    cache, out = tmp_path / "cache", tmp_path / "run"
+    config = _config(tmp_path, "bad", **changes)
+    args = ["train", "--config", str(config), "--out", str(out), "--cache", str(cache)]
+    started = time.perf_counter()
+    result = runner.invoke(app, args)
+    assert result.exit_code == 2, result.output
+    assert message in result.stderr
+    assert not cache.exists() and not out.exists()  # nothing was prepared or written
+    assert time.perf_counter() - started < 10
+
+
+def test_resume_errors_exit_2(tiny_run, tmp_path):
+    tmp, cache, out, _ = tiny_run
+    nothing = ["train", "--config", str(_config(tmp, "tiny")), "--out", str(tmp_path / "new")]
+    result = runner.invoke(app, [*nothing, "--cache", str(cache), "--resume"])
+    assert result.exit_code == 2 and "holds no complete checkpoint bundle" in result.stderr
+    other = _config(tmp_path, "other", image_size=48)
+    args = ["train", "--config", str(other), "--out", str(out), "--cache", str(cache), "--resume"]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 2 and "image_size: bundle 32 vs requested 48" in result.stderr
+    args = ["train", "--config", str(_config(tmp, "tiny")), "--out", str(out)]
+    result = runner.invoke(app, [*args, "--cache", str(cache), "--task", "jujube_cup", "--resume"])
+    assert (
+        result.exit_code == 2 and "task: bundle 'stack' vs requested 'jujube_cup'" in result.stderr
+    )
+    result = runner.invoke(app, [*args, "--cache", str(cache)])  # no --resume on a used --out
+    assert result.exit_code == 2 and "already holds a run" in result.stderr
+
+
+def test_sigkill_mid_training_then_resume_reaches_the_total(tiny_run, tmp_path):
+    _, cache, _, _ = tiny_run
+    total = 192
+    config = _config(tmp_path, "long", total_steps=total, eval_every=64, checkpoint_every=32)
+    out = tmp_path / "run"
+    cmd = [
+        sys.executable,
+        "-m",
+        "evovla_sb3.cli",
+        "train",
+        "--config",
+        str(config),
+        "--out",
+        str(out),
+        "--cache",
+        str(cache),
+    ]
+    env = {**os.environ, "MUJOCO_GL": "egl"}
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    try:
+        deadline = time.time() + 240
+        while time.time() < deadline:
+            latest = latest_bundle(out / "checkpoints")
+            if latest is not None and load_bundle(latest).step >= 64:
+                break
+            assert proc.poll() is None, "the run ended before it could be killed"
+            time.sleep(0.2)
+        else:
+            pytest.fail("no checkpoint at step >= 64 within 240 s")
+        os.kill(proc.pid, signal.SIGKILL)
+    finally:
+        proc.wait()
+    killed_at = load_bundle(latest_bundle(out / "checkpoints")).step
+    assert killed_at < total
+    assert not (out / "report.json").exists()
+    result = subprocess.run([*cmd, "--resume", "--json"], capture_output=True, text=True, env=env)
+    assert result.returncode == 0, result.stderr[-2000:]
+    report = json.loads(result.stdout.strip().splitlines()[-1])
+    assert report["steps"] >= total
+    full = json.loads((out / "report.json").read_text())
+    assert full["resumed"] is True
+    steps = [r["step"] for r in full["reward_terms"]]
+    assert steps == sorted(steps) and steps[0] == 32 and steps[-1] >= total  # no gap, no repeat
+    assert len(steps) == len(set(steps))
+    evals = [e["step"] for e in full["learning_curve"]]
+    assert evals[:2] == [0, 64]  # the periodic evaluations before the kill are kept
+    names = sorted(p.name for p in (out / "checkpoints").iterdir())
+    assert all(n.startswith("step_") for n in names)  # no partial bundle left behind
+    for name in names:
+        assert load_bundle(out / "checkpoints" / name).step <= report["steps"]
+    assert load_bundle(out / "final").step == report["steps"]
+    assert any((out / "tb").rglob("events.out.tfevents.*"))

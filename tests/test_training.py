@@ -1,0 +1,208 @@
+"""Training config validation, the report's statistics, and checkpoint bundle round trips."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch as th
+
+from evovla_sb3.algos import DualValuePPO
+from evovla_sb3.data.stats import load_task_stats
+from evovla_sb3.evaluation.checkpoint import wilson
+from evovla_sb3.policies import EvoVLAPolicy
+from evovla_sb3.rewards.compact import load_default_evaluator
+from evovla_sb3.stages.pipeline import load_shipped_dictionary
+from evovla_sb3.training.bundle import (
+    BundleError,
+    check_compatible,
+    latest_bundle,
+    load_bundle,
+    prune_bundles,
+    restore_shaping,
+    save_bundle,
+)
+from evovla_sb3.training.config import ConfigError, TrainConfig, config_from_dict, load_config
+from evovla_sb3.training.envs import make_venv, shaping_config_for, shaping_of
+from evovla_sb3.training.report import new_history, sample_efficiency
+
+
+@pytest.mark.parametrize(
+    ("data", "match"),
+    [
+        ({"total_step": 5}, r"unknown key\(s\) \['total_step'\]"),
+        ({"image_size": 8}, r"image_size = 8 is out of range: must be in \[16, 256\]"),
+        ({"ppo": {"gamma": 1.5}}, r"ppo.gamma = 1.5 is out of range"),
+        ({"ppo": {"lr": 1e-3}}, r"ppo: unknown key\(s\) \['lr'\]"),
+        ({"max_episode_steps": 2}, r"max_episode_steps = 2 is out of range"),
+        ({"demos_dir": ""}, r"demos_dir = '' must be a folder path"),
+        ({"baseline": "ppo", "ablations": ["no_memory"]}, "apply to baseline 'evovla' only"),
+    ],
+)
+def test_config_errors_name_the_file_and_key(tmp_path, data, match):
+    path = tmp_path / "train.json"
+    path.write_text(json.dumps(data))
+    with pytest.raises(ConfigError, match=match) as err:
+        load_config(path)
+    assert str(path) in str(err.value)
+
+
+def test_small_values_for_smoke_runs_are_allowed():
+    cfg = config_from_dict(
+        {
+            "image_size": 16,
+            "demos": 1,
+            "total_steps": 64,
+            "max_episode_steps": 16,
+            "features_dim": 8,
+            "near_miss_episodes": 0,
+            "ppo": {"n_steps": 8, "batch_size": 8},
+        }
+    )
+    assert cfg.image_size == 16 and cfg.ppo.n_steps == 8 and cfg.max_episode_steps == 16
+
+
+def test_wilson_interval_by_hand():
+    lo, hi = wilson(8, 10)
+    # p = 0.8, z = 1.96: centre (0.8 + 0.19208) / 1.38416, half 1.96 sqrt(0.016 + 0.0009604)/1.38416
+    assert lo == pytest.approx(0.4902, abs=1e-4) and hi == pytest.approx(0.9433, abs=1e-4)
+    assert wilson(0, 5)[0] == 0.0 and wilson(5, 5)[1] == 1.0
+
+
+def test_sample_efficiency_is_censored_when_not_reached():
+    evals = [{"step": 0, "success_rate": 0.1}, {"step": 100, "success_rate": 0.5}]
+    assert sample_efficiency(evals, 300) == {
+        "target_sr": 0.5,
+        "reached": True,
+        "steps": 100,
+        "text": "100 steps",
+    }
+    out = sample_efficiency(evals[:1], 300)
+    assert out["reached"] is False and out["steps"] is None and out["text"] == "not reached by 300"
+
+
+# ------------------------------------------------------------------------------ bundles
+SMALL_POLICY = dict(backbone="cnn", chunk_size=8, features_dim=16, net_arch=dict(pi=[16], vf=[16]))
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """A tiny DualValuePPO after one rollout on the real shaped env stack (32 px, 2 envs)."""
+    threads = th.get_num_threads()
+    th.set_num_threads(1)
+    cfg = config_from_dict(
+        {
+            "image_size": 32,
+            "n_envs": 2,
+            "max_episode_steps": 12,
+            "features_dim": 16,
+            "ppo": {"n_steps": 16, "batch_size": 16, "n_epochs": 1},
+        }
+    )
+    stats = load_task_stats("stack")
+    evaluator, dictionary = load_default_evaluator("stack"), load_shipped_dictionary("stack")
+    shaping_config = shaping_config_for(cfg)
+    venv = make_venv("stack", 2, 32, stats, shaping_config, evaluator, dictionary, 12)
+    model = DualValuePPO(
+        EvoVLAPolicy,
+        venv,
+        n_steps=16,
+        batch_size=16,
+        n_epochs=1,
+        seed=0,
+        policy_kwargs=SMALL_POLICY,
+    )
+    model.learn(32)
+    folder = save_bundle(
+        tmp_path_factory.mktemp("ckpt") / "step_00000032",
+        model=model,
+        config=cfg,
+        shaping_config=shaping_config,
+        dictionary=dictionary,
+        evaluator=evaluator,
+        stats=stats,
+        shaping=shaping_of(venv),
+        history=new_history(),
+        extra={"hr_stage_map": None},
+    )
+    yield cfg, model, venv, folder
+    venv.close()
+    th.set_num_threads(threads)
+
+
+def test_bundle_round_trip_gives_identical_predictions_and_shaping_states(trained):
+    cfg, model, venv, folder = trained
+    bundle = load_bundle(folder)
+    assert bundle.task == "stack" and bundle.step == model.num_timesteps == 32
+    assert bundle.config == cfg and bundle.shaping_config == shaping_config_for(cfg)
+    loaded = bundle.load_model()
+    obs = venv.reset()
+    a1, _ = model.predict(obs, deterministic=True)
+    a2, _ = loaded.predict(obs, deterministic=True)
+    np.testing.assert_array_equal(a1, a2)
+    for p, q in zip(
+        model.policy.optimizer.state_dict()["state"].values(),
+        loaded.policy.optimizer.state_dict()["state"].values(),
+        strict=True,
+    ):
+        assert th.equal(p["exp_avg"], q["exp_avg"])
+    # a new env stack restored from the bundle holds the same tracker / POE / LHM states
+    fresh = make_venv(
+        "stack",
+        2,
+        32,
+        bundle.stats,
+        bundle.shaping_config,
+        bundle.load_evaluator(),
+        bundle.load_dictionary(),
+        12,
+    )
+    try:
+        old, new = shaping_of(venv), shaping_of(fresh)
+        saved = bundle.shaping_state()
+        restore_shaping(new, saved)
+        for key, value in saved["tracker"].items():
+            np.testing.assert_array_equal(new.stage.tracker.state_dict()[key], value)
+        for name, w in old.curiosity.model.forward_model.state_dict().items():
+            assert th.equal(new.curiosity.model.forward_model.state_dict()[name], w)
+        assert new.curiosity.model.num_updates == saved["poe"]["num_updates"] > 0
+        for name, w in saved["lhm"]["module"].items():
+            assert th.equal(new.progress.memory.state_dict()["module"][name], w)
+    finally:
+        fresh.close()
+
+
+def test_bundle_of_another_shape_or_task_is_refused(trained, tmp_path):
+    cfg, _, _, folder = trained
+    bundle = load_bundle(folder)
+    check_compatible(bundle, cfg)  # the same settings fit
+    for change in ({"task": "jujube_cup"}, {"image_size": 64}, {"baseline": "bc_ppo"}):
+        other = config_from_dict({**cfg.to_dict(), **change})
+        with pytest.raises(BundleError, match=next(iter(change))):
+            check_compatible(bundle, other)
+    with pytest.raises(BundleError, match="not a checkpoint bundle"):
+        load_bundle(tmp_path)
+
+
+def test_latest_bundle_skips_incomplete_folders_and_prune_keeps_the_newest(trained, tmp_path):
+    _, _, _, folder = trained
+    import shutil
+
+    for step in (16, 48, 64):
+        shutil.copytree(folder, tmp_path / f"step_{step:08d}")
+    (tmp_path / "step_00000096").mkdir()  # a bundle killed before bundle.json: not complete
+    (tmp_path / "step_00000064" / "bundle.json").unlink()
+    assert latest_bundle(tmp_path).name == "step_00000048"
+    prune_bundles(tmp_path, keep=1)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "step_00000048",
+        "step_00000064",
+        "step_00000096",
+    ]
+
+
+def test_trainconfig_defaults_are_the_documented_main_job():
+    cfg = TrainConfig()
+    assert cfg.task == "stack" and cfg.baseline == "evovla" and cfg.image_size == 64
+    assert config_from_dict(cfg.to_dict()) == cfg
