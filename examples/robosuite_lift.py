@@ -33,7 +33,7 @@ import sys
 import time
 
 import numpy as np
-import torch
+from _common import add_scorer_args, build_scorer, print_report
 
 from evovla_sb3.integrations import load_integration_dictionary
 from evovla_sb3.integrations.robosuite_env import (
@@ -43,32 +43,6 @@ from evovla_sb3.integrations.robosuite_env import (
 )
 from evovla_sb3.rewards.shaping import TERM_KEYS, ShapingConfig
 from evovla_sb3.wrappers import shape_env
-
-
-def build_scorer(args, dictionary, num_views: int):
-    """The scorer the flags ask for, and a label saying whether it is calibrated."""
-    if args.scorer == "openclip":
-        from evovla_sb3.rewards.openclip_scorer import OpenCLIPScorer
-
-        scorer = OpenCLIPScorer(args.model, pretrained=args.pretrained, view=0)
-        if args.pretrained is None:
-            return scorer, f"OpenCLIPScorer({args.model}), random weights -- UNCALIBRATED"
-        return scorer, f"OpenCLIPScorer({args.model}, {args.pretrained}) (not tuned on Lift)"
-    from evovla_sb3.rewards.compact import CompactConfig, CompactEvaluator
-
-    if args.evaluator is not None:
-        scorer = CompactEvaluator.load(args.evaluator)
-        return scorer, f"CompactEvaluator({args.evaluator}), task {scorer.task!r}"
-    texts = list(dict.fromkeys(t for triplet in dictionary.triplets for t in triplet.texts()))
-    with torch.random.fork_rng(devices=[]):  # seeded init, global RNG left as it was
-        torch.manual_seed(args.seed)
-        scorer = CompactEvaluator(
-            CompactConfig(image_size=64, num_views=num_views),
-            basis_texts=texts,
-            task=dictionary.task_name,
-            instruction=dictionary.task_description,
-        )
-    return scorer, "CompactEvaluator architecture, random weights -- UNCALIBRATED"
 
 
 def scripted_lift(obs, t: int, rng, noise: float = 0.05) -> np.ndarray:
@@ -91,22 +65,15 @@ def scripted_lift(obs, t: int, rng, noise: float = 0.05) -> np.ndarray:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--steps", type=int, default=200, help="env steps to run (>= 40)")
+    add_scorer_args(parser)
     parser.add_argument("--horizon", type=int, default=50, help="steps per episode")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--image-size", type=int, default=64)
-    parser.add_argument("--policy", choices=("scripted", "random"), default="scripted")
-    parser.add_argument("--scorer", choices=("compact", "openclip"), default="compact")
-    parser.add_argument("--evaluator", default=None, help="trained compact evaluator checkpoint")
-    parser.add_argument("--model", default="ViT-B-32", help="open_clip architecture")
-    parser.add_argument("--pretrained", default=None, help="open_clip tag or weights file")
     args = parser.parse_args(argv)
     if args.steps < 40:
         parser.error("--steps must be >= 40 (the start and end POE windows are 20 steps each)")
 
     dictionary = load_integration_dictionary("lift")
     env = make_robosuite_lift(image_size=args.image_size, seed=args.seed, horizon=args.horizon)
-    scorer, label = build_scorer(args, dictionary, num_views=2)
+    scorer, label = build_scorer(args, dictionary, 2, "Lift")
     env = shape_env(
         env,
         scorer,
@@ -142,22 +109,12 @@ def main(argv=None) -> int:
     elapsed = time.perf_counter() - start
     env.close()
 
-    losses = np.asarray(losses)
-    print(f"scorer: {label}")
-    print(
+    env_line = (
         f"env: robosuite Lift (Panda, OSC_POSE), 2 views {args.image_size}x{args.image_size}, "
         f"{args.policy} policy, {args.steps} steps, {len(stages)} full episodes, "
         f"cube lifted in {successes}"
     )
-    print(f"shaped steps/s: {args.steps / elapsed:.1f} (scorer, POE and memory included)")
-    print("mean reward per step:")
-    for key in TERM_KEYS:
-        print(f"  {key:22s} {np.mean(terms[key]):+.5f}")
-    print(
-        f"POE forward loss: first 20 steps {np.nanmean(losses[:20]):.4f} -> "
-        f"last 20 steps {np.nanmean(losses[-20:]):.4f}"
-    )
-    print(f"highest stage reached per episode (of {dictionary.num_stages}): {stages}")
+    print_report(label, env_line, args.steps, elapsed, terms, losses, stages, dictionary.num_stages)
     return 0
 
 
