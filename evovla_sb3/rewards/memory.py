@@ -58,6 +58,10 @@ enter each step as constants. Steady progress (next r_stage > 0) pushes
 Call order per env step: ``step`` -> env step -> ``learn(r_stage_next)`` -> ``reset(done)``;
 envs reset between ``step`` and ``learn`` are left out of the loss.
 
+Overlap: the Adam step that closes a BPTT window runs in a worker thread while the caller steps
+the envs; the next :meth:`LongHorizonMemory.step` (and ``reset``, ``state_dict``) waits for it
+first, so results equal a serial run. Read the weights after :meth:`LongHorizonMemory.wait`.
+
 Determinism: weights are initialized from a local ``torch.Generator(seed)`` (the global torch RNG
 is untouched) and nothing else is random. :meth:`LongHorizonMemory.state_dict` holds the weights,
 the stores, the GRU states and the optimizer, so a restored instance reproduces the next step.
@@ -68,6 +72,7 @@ from __future__ import annotations
 import copy
 import math
 import numbers
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 
 import torch
@@ -217,6 +222,9 @@ class LongHorizonMemory(nn.Module):
         self._state_graph: torch.Tensor | None = None  # GRU state with graph since the last cut
         self._graph_steps = 0  # steps since the last cut
         self._losses: list[torch.Tensor] = []  # un-stepped losses of this BPTT window
+        # a closed window's backward pass and Adam step run here, overlapping the env step
+        self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="lhm-update")
+        self._pending_update: Future | None = None
 
     # ------------------------------------------------------------------ inputs
     def _tensor(self, name: str, x, shape: tuple[int, ...]) -> torch.Tensor:
@@ -285,6 +293,7 @@ class LongHorizonMemory(nn.Module):
             readout ``p``, ``r_prog`` ``(n,)`` = ``progress_gate * r_base``, ``fused`` ``(n, d)``
             and ``slot`` ``(n,)`` where ``x`` was inserted.
         """
+        self.wait()
         cfg = self.config
         n, d, K = self.n_envs, cfg.dim, cfg.top_k
         lat = self._tensor("latent", latent, (n, cfg.input_dim))
@@ -375,17 +384,28 @@ class LongHorizonMemory(nn.Module):
         self._pending = self._pending_ok = None
         self._losses.append(loss)
         if self._graph_steps >= self.config.bptt_steps:
-            self.optimizer.zero_grad(set_to_none=True)
-            torch.stack(self._losses).mean().backward()
-            self.optimizer.step()
+            window = torch.stack(self._losses).mean()
+            self._pending_update = self._worker.submit(self._descend, window)
             self._state_graph, self._graph_steps, self._losses = None, 0, []
         return float(loss.detach())
+
+    def _descend(self, loss: torch.Tensor) -> None:
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizer.step()
+
+    def wait(self) -> None:
+        """Finish the Adam step a closed BPTT window started (it overlaps the env step)."""
+        if self._pending_update is not None:
+            pending, self._pending_update = self._pending_update, None
+            pending.result()
 
     def reset(self, mask=None) -> None:
         """Clear the stores, timestamps, counts, step counters and GRU states of envs in ``mask``.
 
         ``mask``: ``(n_envs,)`` bool, or None for every env.
         """
+        self.wait()
         m = self._mask(mask)
         with torch.no_grad():
             self.items[m] = 0.0
@@ -409,6 +429,7 @@ class LongHorizonMemory(nn.Module):
         next step is still identical, the later optimizer steps fall at other times.
         Holds only tensors, numbers, strings and dicts (``torch.load(weights_only=True)`` works).
         """
+        self.wait()
         return {
             "config": asdict(self.config),
             "n_envs": self.n_envs,
@@ -418,6 +439,7 @@ class LongHorizonMemory(nn.Module):
 
     def load_state_dict(self, state: dict, strict: bool = True, assign: bool = False):
         """Restore :meth:`state_dict` output; config and ``n_envs`` must match this instance's."""
+        self.wait()
         if state.get("config") != asdict(self.config) or state.get("n_envs") != self.n_envs:
             raise InvalidConfigError(
                 f"checkpoint LHM config {state.get('config')} with n_envs={state.get('n_envs')} "

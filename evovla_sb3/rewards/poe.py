@@ -32,6 +32,13 @@ Rewards (per env ``i``), with the prediction made *before* the update on this st
   ``loss_ema`` (initialized to the first loss), ``r_base = ReLU(L_F_bar(t-1) - L_F_bar(t))``, the
   same scalar for every env (0 on the first step and whenever no update runs).
 
+Overlap: each update's batch loss is computed in :meth:`PoseCuriosity.step` (so ``L_F`` and
+``r_base`` are exact), and its backward pass and Adam step run in a worker thread while the caller
+steps the envs; the next :meth:`~PoseCuriosity.step` (or ``state_dict``) waits for it first.
+Every operation runs in the same order as a serial update, so results are identical; only the
+wall time of the gradient step is hidden (torch releases the GIL). Read the models' weights
+after :meth:`PoseCuriosity.wait`.
+
 There is no per-env state (the models and statistics are shared; the previous pose is the
 wrapper's business), so :meth:`PoseCuriosity.reset` only validates its mask.
 
@@ -44,6 +51,7 @@ from __future__ import annotations
 
 import copy
 import math
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -242,6 +250,9 @@ class PoseCuriosity:
         self._sq_mean, self._sq_count = 0.0, 0
         self.loss_forward_bar: float | None = None
         self.num_updates = 0
+        # the backward pass and Adam step of the last update run here, overlapping the env step
+        self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="poe-update")
+        self._pending: Future | None = None
 
     # ------------------------------------------------------------------ inputs
     @staticmethod
@@ -272,7 +283,7 @@ class PoseCuriosity:
         """``updates_per_step`` Adam steps; mean (pre-step) forward and inverse batch losses."""
         cfg = self.config
         lf_sum = li_sum = 0.0
-        for _ in range(cfg.updates_per_step):
+        for _ in range(cfg.updates_per_step):  # noqa: B007 - the index is used below
             idx = self.rng.integers(0, self._size, cfg.batch_size)
             z, a, zn = (
                 torch.from_numpy(buf[idx]).to(self.device)
@@ -282,14 +293,25 @@ class PoseCuriosity:
             loss_f = torch.mean((self.forward_model.delta(z, a) - target) ** 2)
             loss_i = torch.mean((self.inverse_model(z, zn) - a) ** 2)
             loss = cfg.lambda_forward * loss_f + cfg.lambda_inverse * loss_i
-            self.optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            self.optimizer.step()
             lf_sum += float(loss_f.detach())
             li_sum += float(loss_i.detach())
             self.num_updates += 1
+            self._pending = self._worker.submit(self._descend, loss)
+            if _ + 1 < cfg.updates_per_step:
+                self.wait()  # the next batch loss needs these weights
         k = cfg.updates_per_step
         return lf_sum / k, li_sum / k
+
+    def _descend(self, loss: torch.Tensor) -> None:
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizer.step()
+
+    def wait(self) -> None:
+        """Finish the gradient step started by the last :meth:`step` (see "Overlap")."""
+        if self._pending is not None:
+            pending, self._pending = self._pending, None
+            pending.result()
 
     def _update_rms(self, x: np.ndarray) -> float:
         """Fold ``x`` into the running mean of squares; return the running RMS."""
@@ -312,6 +334,7 @@ class PoseCuriosity:
             update ran), floats.
         """
         cfg = self.config
+        self.wait()
         z = self._check("z_t", z_t, Z_DIM, None)
         n = len(z)
         a = self._check("a_t", a_t, cfg.action_dim, n)
@@ -364,6 +387,7 @@ class PoseCuriosity:
         Holds only tensors, Python numbers, strings and dicts, so ``torch.save`` and
         ``torch.load(weights_only=True)`` round-trip it.
         """
+        self.wait()
         return {
             "config": asdict(self.config),
             "forward_model": copy.deepcopy(self.forward_model.state_dict()),
@@ -384,6 +408,7 @@ class PoseCuriosity:
 
     def load_state_dict(self, state: dict) -> None:
         """Restore :meth:`state_dict` output; the config must match this instance's."""
+        self.wait()
         if state.get("config") != asdict(self.config):
             raise InvalidConfigError(
                 f"checkpoint POE config {state.get('config')} differs from this instance's "
