@@ -126,7 +126,8 @@ def _episode(n, kinds, gen, steps=16):
 
 def test_gate_learns_lower_on_oscillation_than_on_steady_progress():
     n = 32
-    mem = _mem(n=n, lr=3e-3, bptt_steps=4)
+    # constructed next-step signals of 0.03 (steady) or alternating: progress above 0.001
+    mem = _mem(n=n, lr=3e-3, bptt_steps=4, progress_epsilon=1e-3)
     gen = torch.Generator().manual_seed(1)
     for _ in range(40):  # 640 steps, mixed batches
         mem.reset()

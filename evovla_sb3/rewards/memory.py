@@ -46,9 +46,14 @@ first step, then ``min(t, K)`` selected items at step ``t``: a policy consuming 
 accept an all-False mask on the first step.
 
 Training target (:meth:`LongHorizonMemory.learn`): the readout logit of the last :meth:`step`
-predicts whether the *next* stage reward is positive, ``y = 1[r_stage(t+1) > epsilon]``
-(``progress_epsilon``, default 1e-3: an EMA creeping towards a constant score gives tiny positive
-r_stage values for ever, which are not progress), with binary
+predicts whether the stage score keeps rising at the next step, ``y = 1[G(t+1) > epsilon]``,
+with ``G`` the SAR gating window's sum of r_stage (``u_bar(t) - u_bar(t - 8)`` of the active
+stage, :class:`~evovla_sb3.rewards.sar.StageTracker`) and ``epsilon = progress_epsilon`` (0.05,
+a third of the gate threshold). Oscillating scores cancel inside the window sum and stalled ones
+leave it near 0, while a completion raises it for about a window; the bare sign of the next
+r_stage (tried first) was met about as often by score jitter under random actions as by the
+expert on real rollouts. The signal is whatever :meth:`learn` is given; tests feed constructed
+ones. with binary
 cross-entropy; Adam (own optimizer, ``lr``) over all memory parameters (projection, ``Wq``,
 ``Wk``, ``Wv``, ``w_g``, GRU, readout), stepped once per window of ``bptt_steps`` steps with the
 window's mean loss back-propagated through its GRU states (truncated BPTT); the stored items
@@ -108,8 +113,8 @@ class MemoryConfig:
         bptt_steps: truncated-BPTT window of :meth:`LongHorizonMemory.learn`, int >= 1: the
             losses of this many steps are summed and back-propagated through the GRU states
             together, then one Adam step runs and the state graph is cut (1 = one-step gradients).
-        progress_epsilon: r_stage above this counts as progress in the training target, finite
-            >= 0 (default 1e-3; 0 is the plain sign).
+        progress_epsilon: a progress signal above this counts as progress in the training
+            target, finite >= 0 (default 0.05 for the SAR window sum; module doc).
     """
 
     length: int = 16
@@ -123,7 +128,7 @@ class MemoryConfig:
     w_recency: float = 1.0
     w_redundancy: float = 1.0
     bptt_steps: int = 8
-    progress_epsilon: float = 1e-3
+    progress_epsilon: float = 0.05
 
     def __post_init__(self) -> None:
         def bad(name: str, rule: str) -> InvalidConfigError:
@@ -365,7 +370,10 @@ class LongHorizonMemory(nn.Module):
         }
 
     def learn(self, r_stage_next) -> float:
-        """BCE of the last step's readout logit against ``1[r_stage_next > epsilon]``; its value.
+        """BCE of the last step's readout logit against ``1[signal > epsilon]``; its value.
+
+        ``r_stage_next``: the progress signal of the step after the last :meth:`step` (the SAR
+        window sum; see the module doc), ``(n_envs,)``.
 
         The loss joins the current truncated-BPTT window; once the window holds ``bptt_steps``
         steps, their mean is back-propagated (through the GRU states of the window), one Adam

@@ -313,6 +313,7 @@ class StageTracker:
 
         Returned arrays, all of shape (n_envs,):
             ``r_stage``: ``u_bar_kappa(t) - u_bar_kappa(t-1)`` for the stage active at t.
+            ``window_sum``: that stage's window sum of r_stage, ``u_bar(t) - u_bar(t - window)``.
             ``u_kappa``: the raw score of that stage, ``u[i, kappa_scored[i]]`` (for HR).
             ``kappa_scored``: the stage active at t, before any advance.
             ``kappa``: the active stage after this step (the ``stage`` observation).
@@ -355,6 +356,7 @@ class StageTracker:
 
         return {
             "r_stage": r_stage,
+            "window_sum": window_sum,
             "u_kappa": u_kappa,
             "kappa_scored": k,
             "kappa": self.kappa.copy(),

@@ -13,7 +13,7 @@ the one order both the VecEnv wrapper and the gymnasium wrapper stack follow:
    the new ``kappa`` and the image embeddings;
 2. POE scores the transition ``z_t -> z_{t+1}`` of each env's *previously* active stage's
    target -> ``r_cur``, ``r_base``; then records ``z`` for the (possibly new) active target;
-3. LHM trains on this ``r_stage`` (the target of its last prediction), steps on the
+3. LHM trains on this step's SAR window sum (the target of its last prediction), steps on the
    embeddings with ``r_base`` -> ``r_prog`` and the context tokens;
 4. :func:`combine`.
 
@@ -295,7 +295,7 @@ class EvoVLAShaping:
         r_prog = np.zeros(n)
         out["progress_gate"] = np.full(n, np.nan)
         if self.progress is not None:
-            mem = self.progress.step(sar["embedding"], r_base, sar["r_stage"])
+            mem = self.progress.step(sar["embedding"], r_base, sar["window_sum"])
             r_prog = mem["r_prog"]
             out["progress_gate"] = mem["progress_gate"]
             out["memory"], out["memory_mask"] = mem["context"], mem["mask"]

@@ -16,7 +16,8 @@ in :mod:`~evovla_sb3.rewards.sar`, :mod:`~evovla_sb3.rewards.poe` and
   step, so a stage advance switches the target object cleanly between two transitions.
 * :class:`ProgressTerm` (LHM): latent + ``r_base`` ->
   :class:`~evovla_sb3.rewards.memory.LongHorizonMemory` -> ``r_prog = p * r_base`` and the
-  context tokens; it also trains the memory on the documented target (next ``r_stage > 0``).
+  context tokens; it also trains the memory on the documented target (the next SAR window sum
+  above ``progress_epsilon``).
 """
 
 from __future__ import annotations
@@ -187,14 +188,15 @@ class ProgressTerm:
         self.n_envs = int(n_envs)
         self.last_loss = float("nan")
 
-    def step(self, latent, r_base, r_stage) -> dict[str, np.ndarray]:
-        """Train on this step's ``r_stage`` (the target of the previous prediction), then run
+    def step(self, latent, r_base, progress) -> dict[str, np.ndarray]:
+        """Train on this step's progress signal (the SAR window sum: the target of the previous
+        prediction), then run
         one memory step on the new ``latent`` ``(n, D)`` with ``r_base`` ``(n,)``.
 
         Returns ``r_prog``, ``progress_gate``, ``gate`` ``(n,)``, ``context`` ``(n, K, d)``
         float32 and ``mask`` ``(n, K)`` bool, as numpy arrays.
         """
-        self.last_loss = self.memory.learn(torch.as_tensor(np.asarray(r_stage, np.float32)))
+        self.last_loss = self.memory.learn(torch.as_tensor(np.asarray(progress, np.float32)))
         res = self.memory.step(np.asarray(latent, np.float32), np.asarray(r_base, np.float32))
         return {
             "r_prog": res["r_prog"].cpu().numpy().astype(np.float64),

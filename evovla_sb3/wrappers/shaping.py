@@ -50,8 +50,9 @@ class StageAlignedReward(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Stage-Aligned Reward: scores each frame against the stage dictionary and gates stages.
 
     Adds ``info["reward_stage"]``, ``info["stage"]`` (active stage after the step),
-    ``info["stage_scored"]``, ``info["stage_score"]`` (its score ``u``), ``info["stage_advanced"]``
-    and ``info["image_embedding"]``; observation keys ``stage`` and ``instruction``.
+    ``info["stage_scored"]``, ``info["stage_score"]`` (its score ``u``), ``info["stage_advanced"]``,
+    ``info["stage_window_sum"]`` (the gate's window sum) and ``info["image_embedding"]``;
+    observation keys ``stage`` and ``instruction``.
 
     Args:
         env: any env whose frames the image provider can read.
@@ -124,6 +125,7 @@ class StageAlignedReward(gym.Wrapper, gym.utils.RecordConstructorArgs):
         info["stage_scored"] = int(out["kappa_scored"][0])
         info["stage_score"] = float(out["u_kappa"][0])
         info["stage_advanced"] = bool(out["advanced"][0])
+        info["stage_window_sum"] = float(out["window_sum"][0])
         info[EMBEDDING_KEY] = out["embedding"][0]
         return self._obs(obs), reward, terminated, truncated, info
 
@@ -257,7 +259,7 @@ class MemoryGatedProgress(gym.Wrapper, gym.utils.RecordConstructorArgs):
                 "below it"
             )
         r_base = np.array([info.get("reward_progress_base", 0.0)])
-        out = self.term.step(info[EMBEDDING_KEY][None], r_base, [info["reward_stage"]])
+        out = self.term.step(info[EMBEDDING_KEY][None], r_base, [info["stage_window_sum"]])
         info["reward_progress"] = float(out["r_prog"][0])
         info["progress_gate"] = float(out["progress_gate"][0])
         return self._obs(obs, out["context"], out["mask"]), reward, terminated, truncated, info
