@@ -93,15 +93,7 @@ def expert_frames(task: str, dictionary, episodes: int) -> tuple[FrameSet, Frame
                 if term or trunc:
                     break
             n = len(actions)
-            demo = Demo(
-                e,
-                seed,
-                {k: np.stack(v) for k, v in keys.items()},
-                np.array(actions),
-                np.zeros(n),
-                np.zeros(n, bool),
-                np.zeros(n, bool),
-            )
+            demo = Demo.from_rollout(seed, keys, actions, index=e)
             ends = segment(demo, dictionary.events, names)
             if ends is None:
                 skipped += 1

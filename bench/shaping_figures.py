@@ -90,16 +90,7 @@ def rollout(task, policy_name, seed, scorer, dictionary, image_size) -> Rollout:
             obs_keys[k].append(obs[k])
         done = terminated or truncated
     env.close()
-    t = len(actions)
-    demo = Demo(
-        index=0,
-        seed=seed,
-        observations={k: np.stack(v) for k, v in obs_keys.items()},
-        actions=np.stack(actions),
-        rewards=np.zeros(t),
-        terminations=np.zeros(t, bool),
-        truncations=np.zeros(t, bool),
-    )
+    demo = Demo.from_rollout(seed, obs_keys, actions)
     return Rollout(np.stack(sims), np.asarray(gt), np.stack(complete), demo)
 
 

@@ -181,16 +181,7 @@ def fresh_demo(env, seed):
             keys[k].append(v)
         if term or trunc:
             break
-    n = len(actions)
-    return Demo(
-        0,
-        seed,
-        {k: np.stack(v) for k, v in keys.items()},
-        np.array(actions),
-        np.zeros(n),
-        np.zeros(n, bool),
-        np.zeros(n, bool),
-    )
+    return Demo.from_rollout(seed, keys, actions, index=0)
 
 
 def test_shipped_stack_evaluator_scores_own_segment(make, no_minilm):

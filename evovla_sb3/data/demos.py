@@ -116,6 +116,21 @@ class Demo:
     def __len__(self) -> int:
         return len(self.actions)
 
+    @classmethod
+    def from_rollout(cls, seed: int, observations: dict, actions, index: int = -1) -> Demo:
+        """A training-view demo of a recorded rollout (per-key lists of T + 1 observations and
+        T actions), with zero rewards and no episode-end flags: what segmentation needs."""
+        n = len(actions)
+        return cls(
+            index,
+            int(seed),
+            {k: np.stack(v) for k, v in observations.items()},
+            np.asarray(actions),
+            np.zeros(n),
+            np.zeros(n, bool),
+            np.zeros(n, bool),
+        )
+
 
 @dataclass
 class GroundTruth:

@@ -38,6 +38,7 @@ state to a discovered stage without reading ground truth (see
 from __future__ import annotations
 
 import dataclasses
+from abc import ABC, abstractmethod
 
 import numpy as np
 
@@ -87,7 +88,7 @@ def _hold(name: str, grip: float) -> ExpertState:
     )
 
 
-class NearMissPolicy:
+class NearMissPolicy(ABC):
     """Base of the near-miss policies: an expert with an edited plan and a per-step label.
 
     Args:
@@ -130,11 +131,13 @@ class NearMissPolicy:
     def _steps(self) -> int:
         return self._expert.steps
 
+    @abstractmethod
     def _edit(self, plan: list[ExpertState], obj: str, objects: list[str]) -> list[ExpertState]:
-        raise NotImplementedError
+        """The expert's plan with this perturbation applied to the moves of ``obj``."""
 
+    @abstractmethod
     def _label(self) -> str | None:
-        raise NotImplementedError
+        """The expert state the current frame is a near miss of (``None``: not a near miss)."""
 
 
 class HoverPolicy(NearMissPolicy):

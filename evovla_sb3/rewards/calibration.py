@@ -198,16 +198,7 @@ def state_stage_map(task: str, dictionary, seed: int) -> dict[str, int]:
                 break
     finally:
         env.close()
-    n = len(actions)
-    demo = Demo(
-        -1,
-        seed,
-        {k: np.stack(v) for k, v in keys.items()},
-        np.asarray(actions),
-        np.zeros(n),
-        np.zeros(n, bool),
-        np.zeros(n, bool),
-    )
+    demo = Demo.from_rollout(seed, keys, actions)
     ends = (
         segment(demo, dictionary.events, task_class(task).object_names)
         if dictionary.events
@@ -215,7 +206,9 @@ def state_stage_map(task: str, dictionary, seed: int) -> dict[str, int]:
     )
     if ends is None:
         return {}
-    seg = np.minimum(np.searchsorted(np.asarray(ends), np.arange(n), side="left"), len(ends) - 1)
+    seg = np.minimum(
+        np.searchsorted(np.asarray(ends), np.arange(len(actions)), side="left"), len(ends) - 1
+    )
     out = {}
     for name in dict.fromkeys(names):
         steps = seg[np.asarray(names) == name]

@@ -39,7 +39,7 @@ from evovla_sb3.rewards.poe import POEConfig
 from evovla_sb3.rewards.sar import SARConfig
 from evovla_sb3.rewards.terms import CuriosityTerm, ProgressTerm, StageTerm, relative_pose_batch
 
-__all__ = ["ABLATIONS", "TERM_KEYS", "EvoVLAShaping", "ShapingConfig", "combine"]
+__all__ = ["ABLATIONS", "TERM_KEYS", "EvoVLAShaping", "ShapingConfig", "check_rho", "combine"]
 
 # info keys written by the shaping (DESIGN section 10), in the order they are reported
 TERM_KEYS = (
@@ -55,6 +55,13 @@ ABLATIONS = ("no_hard_negatives", "no_smoothing", "no_memory", "no_poe")
 # A pose reader: env index and target object -> ((ee_pos, ee_quat), (obj_pos, obj_quat), yaw
 # symmetry), or None when the provider cannot see that env's state (no POE for it this step).
 PoseReader = Callable[[int, "str | None"], "tuple | None"]
+
+
+def check_rho(rho) -> float:
+    """``rho`` as a float, or :class:`InvalidConfigError` unless it is finite and >= 0."""
+    if isinstance(rho, bool) or not isinstance(rho, numbers.Real) or not 0 <= rho < math.inf:
+        raise InvalidConfigError(f"rho={rho!r}: must be a finite number >= 0 (paper 0.6)")
+    return float(rho)
 
 
 def combine(r_e, r_stage, r_cur, r_prog, rho: float) -> tuple[np.ndarray, np.ndarray]:
@@ -92,9 +99,7 @@ class ShapingConfig:
     device: str = "cpu"
 
     def __post_init__(self) -> None:
-        rho = self.rho
-        if isinstance(rho, bool) or not isinstance(rho, numbers.Real) or not 0 <= rho < math.inf:
-            raise InvalidConfigError(f"ShapingConfig.rho={rho!r}: must be finite >= 0 (paper 0.6)")
+        self.rho = check_rho(self.rho)
         for name, cls in (("sar", SARConfig), ("poe", POEConfig), ("memory", MemoryConfig)):
             value = getattr(self, name)
             if value is None and name != "sar":
@@ -273,6 +278,7 @@ class EvoVLAShaping:
             "stage_score": sar["u_kappa"],
             "stage_scored": sar["kappa_scored"],
             "stage_advanced": sar["advanced"],
+            "stage_window_sum": sar["window_sum"],
         }
         r_cur = r_base = np.zeros(n)
         out["loss_forward"] = out["loss_forward_bar"] = math.nan

@@ -30,6 +30,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import gymnasium as gym
+import mujoco
 import numpy as np
 
 from evovla_sb3.errors import EvoVLAError
@@ -271,8 +272,6 @@ class DiscoversePoseProvider(PoseProvider):
             raise MissingPoseError(
                 f"task {base.task_name!r} has no object {name!r}; its objects: {base.object_names}"
             )
-        import mujoco
-
         quat = np.empty(4)
         mujoco.mju_mat2Quat(quat, base.data.site_xmat[physics.arm.site_id])
         adr = physics.free_qpos[name]

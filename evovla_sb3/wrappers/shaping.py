@@ -26,7 +26,7 @@ from gymnasium import spaces
 from evovla_sb3.rewards.memory import MemoryConfig
 from evovla_sb3.rewards.poe import POEConfig
 from evovla_sb3.rewards.sar import SARConfig
-from evovla_sb3.rewards.shaping import TERM_KEYS, combine
+from evovla_sb3.rewards.shaping import TERM_KEYS, check_rho, combine
 from evovla_sb3.rewards.terms import CuriosityTerm, ProgressTerm, StageTerm, relative_pose_batch
 from evovla_sb3.wrappers.observation import (
     add_keys,
@@ -286,9 +286,7 @@ class IntrinsicReward(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def __init__(self, env: gym.Env, rho: float = 0.6) -> None:
         gym.utils.RecordConstructorArgs.__init__(self, rho=rho)
         gym.Wrapper.__init__(self, env)
-        from evovla_sb3.rewards.shaping import ShapingConfig
-
-        self.rho = ShapingConfig(rho=rho, poe=None, memory=None).rho  # validated
+        self.rho = check_rho(rho)
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)

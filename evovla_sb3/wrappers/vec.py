@@ -159,14 +159,16 @@ class VecEvoVLAReward(VecEnvWrapper):
         images = np.stack([self.image_providers[i](scored[i], infos[i]) for i in range(n)])
         read = None if self.pose_providers is None else self._reader(scored, infos, dones)
         out = self.shaping.step(images, self._actions, rewards, read)
-        terminal_extra = self._extra(out)  # the keys as they were at the terminal step
+        extra = self._extra(out)
         if dones.any():
+            # the keys as they were at the terminal step, then the reset envs' fresh ones
+            terminal_extra = {k: v[dones] for k, v in extra.items()}
             reset_read = None if self.pose_providers is None else self._reader(now, infos, None)
             self.shaping.observe_reset(dones, reset_read)
-        extra = self._extra(out)
-        if self.shaping.progress is not None and dones.any():
-            extra["memory"][dones] = 0.0
-            extra["memory_mask"][dones] = 0
+            extra["stage"] = self.shaping.stage.kappa.copy()
+            if self.shaping.progress is not None:
+                extra["memory"][dones] = 0.0
+                extra["memory_mask"][dones] = 0
         for i in range(n):
             info = infos[i]
             for key in TERM_KEYS:
@@ -176,10 +178,11 @@ class VecEvoVLAReward(VecEnvWrapper):
             info["stage_score"] = float(out["stage_score"][i])
             info["stage_advanced"] = bool(out["stage_advanced"][i])
             info["progress_gate"] = float(out["progress_gate"][i])
-            if dones[i]:
-                info["terminal_observation"] = add_keys(
-                    info["terminal_observation"], {k: v[i] for k, v in terminal_extra.items()}
-                )
+            info["stage_window_sum"] = float(out["stage_window_sum"][i])
+        for j, i in enumerate(np.flatnonzero(dones)):
+            infos[i]["terminal_observation"] = add_keys(
+                infos[i]["terminal_observation"], {k: v[j] for k, v in terminal_extra.items()}
+            )
         return add_keys(obs, extra), out["reward"].astype(np.float32), dones, infos
 
 
