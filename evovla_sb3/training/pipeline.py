@@ -27,7 +27,7 @@ import hashlib
 import json
 import time
 import warnings
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from rich.console import Console
@@ -329,17 +329,9 @@ def _build_model(config: TrainConfig, venv, out: Path):
     from evovla_sb3.policies import EvoVLAPolicy
 
     p = config.ppo
-    kwargs = dict(
-        learning_rate=p.learning_rate,
-        n_steps=p.n_steps,
-        batch_size=p.batch_size,
-        n_epochs=p.n_epochs,
-        gamma=p.gamma,
-        gae_lambda=p.gae_lambda,
-        clip_range=p.clip_range,
-        ent_coef=p.ent_coef,
-        vf_coef=p.vf_coef,
-        max_grad_norm=p.max_grad_norm,
+    # PPOSettings' fields are SB3's keyword names; rho is DualValuePPO's alone
+    kwargs = {k: v for k, v in asdict(p).items() if k != "rho"}
+    kwargs.update(
         seed=config.seed,
         device=config.device,
         tensorboard_log=str(out / "tb"),
