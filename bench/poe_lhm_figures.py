@@ -12,7 +12,7 @@ Three figures, one run, the shaping code the wrappers run (``rewards/terms.py``)
 3. LHM progress gate: the full stack (shipped evaluator, dictionary, POE, memory) trained online
    over interleaved episodes of the expert (steady progress), the hover policy (stalls: a
    repeated failure to descend) and random actions (oscillation); then the mean gate ``p`` per
-   policy on fresh episodes.
+   policy on ``--eval-episodes`` fresh episodes each.
 
     python bench/poe_lhm_figures.py --json out.json
 """
@@ -132,7 +132,7 @@ def contact_novelty(free_steps: int) -> dict:
     }
 
 
-def gate_on_rollouts(rounds: int, image_size: int) -> dict:
+def gate_on_rollouts(rounds: int, image_size: int, eval_episodes: int = 3) -> dict:
     from evovla_sb3.envs.perturbations import HoverPolicy
     from evovla_sb3.evaluation.policies import ExpertPolicy, RandomPolicy
     from evovla_sb3.rewards.compact import load_default_evaluator
@@ -165,7 +165,11 @@ def gate_on_rollouts(rounds: int, image_size: int) -> dict:
     for r in range(rounds):  # online training over interleaved episodes
         for j, name in enumerate(policies):
             episode(name, 30_000 + 10 * r + j)
-    result = {name: episode(name, 40_000 + j) for j, name in enumerate(policies)}
+    result = {}
+    for j, name in enumerate(policies):
+        gates = [episode(name, 40_000 + 10 * e + j) for e in range(eval_episodes)]
+        result[name] = float(np.mean(gates))
+        result[f"{name}_episodes"] = [round(g, 3) for g in gates]
     env.close()
     result["training_episodes"] = rounds * len(policies)
     return result
@@ -176,6 +180,7 @@ def main() -> None:
     parser.add_argument("--expert", type=int, default=10, help="expert episodes for figure 1")
     parser.add_argument("--free", type=int, default=300, help="free-space steps for figure 2")
     parser.add_argument("--rounds", type=int, default=4, help="training rounds for figure 3")
+    parser.add_argument("--eval-episodes", type=int, default=3, help="fresh episodes per policy")
     parser.add_argument("--image-size", type=int, default=64)
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
@@ -183,7 +188,7 @@ def main() -> None:
     print(json.dumps(report, indent=1), flush=True)
     report["poe_contact_novelty"] = contact_novelty(args.free)
     print(json.dumps(report["poe_contact_novelty"], indent=1), flush=True)
-    report["lhm_gate"] = gate_on_rollouts(args.rounds, args.image_size)
+    report["lhm_gate"] = gate_on_rollouts(args.rounds, args.image_size, args.eval_episodes)
     print(json.dumps(report["lhm_gate"], indent=1), flush=True)
     if args.json:
         with open(args.json, "w") as f:

@@ -1,8 +1,8 @@
 """Cost of the EvoVLA reward on Stack with both cameras: batched VecEnv wrapper vs per-env wrappers.
 
 For 1, 4 and 8 envs, in one process and one run, with the same seeded actions, the three
-stacks stepped in alternating blocks of 10 steps (so load drifts on a shared machine hit them
-alike):
+stacks stepped in alternating blocks of ``--block`` steps (so load drifts on a shared machine hit
+them alike):
 
 * ``bare``: a DummyVecEnv of the task;
 * ``vec``: the full stack through :class:`~evovla_sb3.wrappers.vec.VecEvoVLAReward`;
@@ -80,6 +80,20 @@ def build(kind: str, n: int, args, dictionary, make_scorer):
     return venv, clock, scorer
 
 
+def drain(venv) -> None:
+    """Wait for the reward models' background gradient steps, so none spills into another
+    stack's timed block."""
+    if isinstance(venv, VecEvoVLAReward):
+        venv.shaping.wait()
+        return
+    for env in getattr(venv, "envs", []):
+        while isinstance(env, gym.Wrapper):
+            wait = getattr(getattr(env, "term", None), "wait", None)
+            if wait is not None:
+                wait()
+            env = env.env
+
+
 def measure_all(n: int, args, actions, dictionary, make_scorer) -> dict:
     """Step the three stacks in alternating blocks (load drifts hit all three alike)."""
     kinds = ("bare", "vec", "per-env")
@@ -90,7 +104,7 @@ def measure_all(n: int, args, actions, dictionary, make_scorer) -> dict:
     total = dict.fromkeys(kinds, 0.0)
     inside = dict.fromkeys(kinds, 0.0)
     timed = actions[args.warmup :]
-    block = 10
+    block = args.block
     for start in range(0, len(timed), block):
         for kind in kinds:
             venv, clock, _ = stacks[kind]
@@ -98,6 +112,7 @@ def measure_all(n: int, args, actions, dictionary, make_scorer) -> dict:
             t0 = time.perf_counter()
             for a in timed[start : start + block]:
                 venv.step(a[:n])
+            drain(venv)
             total[kind] += time.perf_counter() - t0
             inside[kind] += clock[0]
     steps = len(timed)
@@ -118,6 +133,7 @@ def main() -> None:
     parser.add_argument("--task", default="stack")
     parser.add_argument("--steps", type=int, default=100, help="timed VecEnv steps per run")
     parser.add_argument("--warmup", type=int, default=10)
+    parser.add_argument("--block", type=int, default=10, help="steps per alternating block")
     parser.add_argument("--image-size", type=int, default=128)
     parser.add_argument("--envs", default="1,4,8")
     parser.add_argument("--json", default=None)

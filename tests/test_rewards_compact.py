@@ -93,6 +93,21 @@ def test_resizing_matches_native_resolution(no_minilm):
     np.testing.assert_allclose(ev.encode_images(big), ev.encode_images(small), atol=1e-5)
 
 
+def test_older_checkpoints_without_a_stem_stride_load_with_the_5x5_stem(tmp_path, no_minilm):
+    ev = toy_evaluator(channels=(8, 8, 16, 16), stem_stride=2)
+    state = ev.state()
+    del state["config"]["stem_stride"]  # written before the option existed
+    torch.save(state, tmp_path / "old.pt")
+    old = CompactEvaluator.load(tmp_path / "old.pt")
+    assert old.config.stem_stride == 2
+    np.testing.assert_allclose(old.encode_images(frames()), ev.encode_images(frames()), atol=1e-6)
+    with pytest.raises(ValueError, match="stem_stride"):
+        CompactConfig(stem_stride=3)
+    assert CompactConfig(image_size=32, channels=(8, 8, 8, 8)).downsampling == 32  # 4 * 2^3
+    with pytest.raises(ValueError, match="must divide image_size"):
+        CompactConfig(image_size=32, channels=(8, 8, 8, 8, 8))  # 4 * 2^4 = 64
+
+
 def test_text_transform_matches_hand_computation(no_minilm):
     # sentence embeddings of one dictionary are alike: a shared direction plus small differences
     rng = np.random.default_rng(0)

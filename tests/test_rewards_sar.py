@@ -109,6 +109,8 @@ def test_config_defaults_match_paper():
         ({"theta": math.nan}, "theta"),
         ({"smoothing": "no"}, "smoothing"),
         ({"use_hard_negatives": 1}, "use_hard_negatives"),
+        ({"lookahead": -1}, "lookahead"),
+        ({"lookahead": 1.5}, "lookahead"),
     ],
 )
 def test_config_validation(kwargs, field):
@@ -186,11 +188,35 @@ def test_constant_high_score_passes_warmup_stages_then_stalls():
     # window sum of any stage at t >= 8 is 0.9 * 0.95^(t-8) * (1 - 0.95^8) = 0.302922 * 0.95^(t-8)
     # > 0.15 while 0.95^(t-8) > 0.49518, i.e. t - 8 <= 13: one stage per step for t = 8..21,
     # then never again (the full-window rule keeps t < 8 out: at t=4 the sum 0.167 would pass).
-    tracker = StageTracker(1, 20)
+    tracker = StageTracker(1, 20, SARConfig(lookahead=0))
     outs = _run(tracker, [[[0.9] * 20]] * 300)
     fired = [t + 1 for t, o in enumerate(outs) if o["advanced"][0]]
     assert fired == list(range(8, 22))
     assert tracker.kappa[0] == 14
+    # with the default lookahead 1 the next stage fires too: two stages per step, 20 by t = 17
+    tracker = StageTracker(1, 20)
+    outs = _run(tracker, [[[0.9] * 20]] * 300)
+    assert [t + 1 for t, o in enumerate(outs) if o["advanced"][0]] == list(range(8, 18))
+    assert tracker.kappa[0] == 19 and tracker.finished[0]
+
+
+def test_lookahead_passes_a_stage_the_scorer_missed():
+    # alpha = 1, window 2. Stage 0's score never rises (the scorer missed its completion);
+    # stage 1 scores 0.9 from t=3. At t=3 stage 1's own window sum u_1(3) - u_1(1) = 0.9 > 0.15
+    # and u_1 = 0.9 > theta: with lookahead 1 the tracker passes stages 0 and 1 (kappa 0 -> 2);
+    # the strict gate (lookahead 0) waits on stage 0 for good.
+    rows = [[[0.1, 0.0, 0.0]]] * 2 + [[[0.1, 0.9, 0.0]]] * 3
+    strict = StageTracker(1, 3, SARConfig(alpha=1.0, window=2, lookahead=0))
+    assert not any(o["advanced"][0] for o in _run(strict, rows)) and strict.kappa[0] == 0
+    tracker = StageTracker(1, 3, SARConfig(alpha=1.0, window=2))
+    outs = _run(tracker, rows)
+    assert [bool(o["advanced"][0]) for o in outs] == [False, False, True, False, False]
+    assert outs[2]["kappa_scored"][0] == 0 and tracker.kappa[0] == 2
+    # r_stage and the window sum stay those of the stage active when scored (stage 0 at t=3)
+    assert outs[2]["r_stage"][0] == pytest.approx(0.0)
+    # two stages ahead is out of reach of lookahead 1
+    far = StageTracker(1, 3, SARConfig(alpha=1.0, window=2))
+    assert not any(o["advanced"][0] for o in _run(far, [[[0.1, 0.0, 0.9]]] * 4))
 
 
 def test_constant_low_and_settled_oscillating_scores_never_advance():
@@ -235,7 +261,7 @@ def test_a_stage_completed_while_waiting_passes_right_after_its_predecessor():
     # t=2: stage 0's sum u(2) - u(0) = 0.9 > 0.15, u = 0.9 -> advance (full window at t=2).
     # t=3: stage 1's own history: u_1(3) - u_1(1) = 0.9 - 0 -> advance at once (catch-up), where
     # a window restarted at the advance would have seen no rise and stalled.
-    tracker = StageTracker(1, 3, SARConfig(alpha=1.0, window=2))
+    tracker = StageTracker(1, 3, SARConfig(alpha=1.0, window=2, lookahead=0))
     outs = _run(tracker, [[[0.9, 0.0, 0.0]], [[0.9, 0.9, 0.0]], [[0.9, 0.9, 0.0]]])
     assert [bool(o["advanced"][0]) for o in outs] == [False, True, True]
     assert outs[2]["kappa_scored"][0] == 1 and tracker.kappa[0] == 2
@@ -246,7 +272,7 @@ def test_a_stage_completed_while_waiting_passes_right_after_its_predecessor():
         (1, [False, False, True, True, False]),
         (2, [False, False, True, False, True]),
     ):
-        tracker = StageTracker(1, 3, SARConfig(alpha=1.0, window=3, min_dwell=dwell))
+        tracker = StageTracker(1, 3, SARConfig(alpha=1.0, window=3, min_dwell=dwell, lookahead=0))
         assert [bool(o["advanced"][0]) for o in _run(tracker, rows)] == expected
 
 

@@ -8,11 +8,12 @@ import torch
 from tiny_scorer import TinyScorer
 
 from evovla_sb3.envs import make_env
+from evovla_sb3.errors import InvalidConfigError
 from evovla_sb3.rewards.memory import MemoryConfig
 from evovla_sb3.rewards.poe import POEConfig
 from evovla_sb3.rewards.pose import relative_pose
 from evovla_sb3.rewards.scorer import ImageInputError, ImageTextScorer
-from evovla_sb3.rewards.shaping import combine
+from evovla_sb3.rewards.shaping import ShapingConfig, combine
 from evovla_sb3.rewards.terms import CuriosityTerm, ProgressTerm, relative_pose_batch
 from evovla_sb3.stages.dictionary import StageDictionary, Triplet
 from evovla_sb3.wrappers.providers import (
@@ -120,6 +121,38 @@ def test_progress_term_reward_is_gate_times_base_and_trains():
     np.testing.assert_allclose(out["r_prog"], out["progress_gate"] * [0.5, 0.0], rtol=1e-6)
     assert out["context"].shape == (2, 2, 8) and out["mask"].all()
     assert np.isfinite(term.last_loss)
+
+
+def test_reward_models_run_on_their_own_thread_count_and_restore_the_callers():
+    torch_threads = torch.get_num_threads()
+    term = ProgressTerm(2, MemoryConfig(dim=8, length=4, top_k=2, gru_hidden=8, input_dim=5))
+    seen = []
+    original = term.memory.step
+
+    def spy(*args):
+        seen.append(torch.get_num_threads())
+        return original(*args)
+
+    term.memory.step = spy
+    term.step(np.zeros((2, 5)), np.zeros(2), np.zeros(2))
+    assert seen == [1] and torch.get_num_threads() == torch_threads
+    with pytest.raises(InvalidConfigError, match="torch_threads"):
+        ShapingConfig(torch_threads=0)
+    unset = ShapingConfig(torch_threads=None)
+    assert ShapingConfig.from_dict(unset.to_dict()).torch_threads is None
+
+
+def test_learn_then_step_equals_step_with_the_signal():
+    """EvoVLAShaping learns early (overlapping POE) and steps later: same numbers."""
+    cfg = MemoryConfig(dim=8, length=4, top_k=2, gru_hidden=8, input_dim=5, bptt_steps=2)
+    joined, split = ProgressTerm(2, cfg, seed=3), ProgressTerm(2, cfg, seed=3)
+    rng = np.random.default_rng(1)
+    for _ in range(7):
+        x, r, g = rng.normal(size=(2, 5)), rng.uniform(size=2), rng.normal(size=2)
+        a = joined.step(x, r, g)
+        split.learn(g)
+        b = split.step(x, r)
+        np.testing.assert_array_equal(a["progress_gate"], b["progress_gate"])
 
 
 def test_observation_and_simulator_pose_providers_agree():

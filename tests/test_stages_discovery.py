@@ -13,7 +13,8 @@ from evovla_sb3.cli import app
 from evovla_sb3.data.collect import collect_demos
 from evovla_sb3.data.demos import EVAL_ONLY
 from evovla_sb3.envs import TASKS
-from evovla_sb3.stages.offline import align
+from evovla_sb3.stages.dictionary import StageDictionary, Triplet
+from evovla_sb3.stages.offline import align, expand, merge_repeats, stage_ends
 from evovla_sb3.stages.pipeline import discover_folder, load_shipped_dictionary, recall_folder
 from evovla_sb3.stages.qc import check_dictionary, clauses
 from evovla_sb3.stages.recall import (
@@ -24,7 +25,7 @@ from evovla_sb3.stages.recall import (
 )
 
 runner = CliRunner()
-SHIPPED_STAGES = {"stack": 18, "jujube_cup": 19, "block_bridge": 79}
+SHIPPED_STAGES = {"stack": 18, "jujube_cup": 18, "block_bridge": 72}
 
 
 @pytest.fixture(scope="module")
@@ -71,6 +72,26 @@ def test_alignment_merges_extra_and_bridges_missing_events():
         4,
     ]
     assert align(["arrive", "squeezed", "arrive-held"], reference) == [0, None, 1, 2]
+
+
+def test_repeated_events_that_read_the_same_become_one_stage():
+    above = Triplet("gripper 3 to 10 cm above the bar A", "gripper far away", "gripper beside it")
+    level = Triplet("pads level with the bar A", "gripper far away", "pads above the bar A")
+    assert merge_repeats([above, above, above, level, above]) == [[0, 1, 2], [3], [4]]
+    # a merged stage stores its run of labels; segmentation aligns them all and ends the stage
+    # at the run's first event (the last stage at the demonstration's end)
+    labels, firsts = expand(["arrive|arrive|arrive", "arrive", "closed|closed"])
+    assert labels == ["arrive"] * 4 + ["closed"] * 2 and firsts == [0, 3, 4]
+    assert stage_ends([5, 9, 14, 20, 26, 31], firsts) == [5, 20, 31]
+
+
+def test_qc_rejects_a_stage_that_reads_like_the_previous_one():
+    above = Triplet("fingers open; gripper above the bar A", "fingers closed", "gripper beside it")
+    lift = Triplet("the bar A lifted", "the bar A on the table", "the bar A lifted 1 cm")
+    d = StageDictionary("t", "do it", [above, above, lift])
+    problems = check_dictionary(d)
+    assert [(p.stage, p.field) for p in problems] == [("stage_1", "positive")]
+    assert "stage_0" in problems[0].message and "merge" in problems[0].fix
 
 
 # -- offline discovery on real demonstrations ----------------------------------------------------

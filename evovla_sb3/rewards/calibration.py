@@ -51,7 +51,12 @@ from evovla_sb3.data.demos import Demo
 from evovla_sb3.envs import make_env, task_class
 from evovla_sb3.envs.expert import ScriptedExpert
 from evovla_sb3.envs.perturbations import NEAR_MISS_POLICIES
-from evovla_sb3.rewards.compact import CompactConfig, CompactEvaluator, dictionary_fingerprint
+from evovla_sb3.rewards.compact import (
+    CompactConfig,
+    CompactEvaluator,
+    area_resize,
+    dictionary_fingerprint,
+)
 from evovla_sb3.stages.offline import segment
 from evovla_sb3.stages.pipeline import discovered_ends
 
@@ -128,14 +133,10 @@ class FrameSet:
 
 
 def resize_views(images: np.ndarray, size: int) -> np.ndarray:
-    """Area-resize uint8 ``(n, V, H, W, 3)`` to ``(n, V, size, size, 3)`` (as the tower does)."""
+    """:func:`~evovla_sb3.rewards.compact.area_resize` of uint8 ``(n, V, H, W, 3)`` views."""
     arr = np.asarray(images)
-    if arr.shape[2:4] == (size, size):
-        return np.ascontiguousarray(arr)
     n, v, h, w, _ = arr.shape
-    x = torch.from_numpy(np.ascontiguousarray(arr)).permute(0, 1, 4, 2, 3).reshape(n * v, 3, h, w)
-    x = F.interpolate(x.float(), size=(size, size), mode="area").round().clamp(0, 255)
-    return x.to(torch.uint8).reshape(n, v, 3, size, size).permute(0, 1, 3, 4, 2).numpy()
+    return area_resize(arr.reshape(n * v, h, w, 3), size).reshape(n, v, size, size, 3)
 
 
 def segment_labels(ends: Sequence[int], num_obs: int) -> tuple[np.ndarray, np.ndarray]:

@@ -39,6 +39,7 @@ import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 from torch import nn
@@ -102,7 +103,10 @@ class CompactConfig:
 
     Args:
         image_size: side (px) both views are area-resized to before the trunk; 16..256.
-        channels: output channels of the four stride-2 convs of the shared trunk.
+        channels: output channels of the shared trunk's convs: the stem, then stride-2 3x3 convs.
+        stem_stride: the stem's stride: 4 (a 4x4 patchify kernel, the default: half the trunk's
+            cost at 64 px, measured with ``bench/shaping_overhead.py``) or 2 (a 5x5 kernel, the
+            checkpoints of earlier versions).
         view_dim: width of each view's projection of the trunk features.
         embed_dim: output size; must equal the text tower's 384.
         num_views: camera views per env frame read (2: third-person, wrist).
@@ -111,7 +115,8 @@ class CompactConfig:
     """
 
     image_size: int = 64
-    channels: tuple[int, int, int, int] = (16, 32, 64, 64)
+    channels: tuple[int, ...] = (32, 64, 64)
+    stem_stride: int = 4
     view_dim: int = 160
     embed_dim: int = TEXT_DIM
     num_views: int = 2
@@ -121,6 +126,13 @@ class CompactConfig:
     def __post_init__(self):
         if not 16 <= int(self.image_size) <= 256 or self.image_size % 16:
             raise ValueError(f"image_size={self.image_size} must be a multiple of 16 in [16, 256]")
+        if self.stem_stride not in (2, 4):
+            raise ValueError(f"stem_stride={self.stem_stride} must be 2 or 4")
+        if not self.channels or self.image_size % self.downsampling:
+            raise ValueError(
+                f"channels={self.channels} with stem_stride={self.stem_stride} downsample by "
+                f"{self.downsampling}, which must divide image_size={self.image_size}"
+            )
         if self.embed_dim != TEXT_DIM:
             raise ValueError(f"embed_dim={self.embed_dim} must be {TEXT_DIM} (all-MiniLM-L6-v2)")
         if self.text_transform not in TEXT_TRANSFORMS:
@@ -130,11 +142,32 @@ class CompactConfig:
         if not self.ridge > 0:
             raise ValueError(f"ridge={self.ridge} must be > 0")
 
+    @property
+    def downsampling(self) -> int:
+        """Total stride of the trunk: the stem's, then 2 per further conv."""
+        return self.stem_stride * 2 ** (len(self.channels) - 1)
+
     @classmethod
     def from_dict(cls, data: dict) -> CompactConfig:
         data = dict(data)
+        data.setdefault("stem_stride", 2)  # checkpoints written before the option existed
         data["channels"] = tuple(data["channels"])
         return cls(**data)
+
+
+def area_resize(frames: np.ndarray, size: int) -> np.ndarray:
+    """Area-resample uint8 frames ``(N, H, W, 3)`` to ``(N, size, size, 3)`` uint8 (OpenCV).
+
+    The one resampling of the evaluator: calibration shrinks demonstration frames with it and
+    the tower applies it to frames of another size, so both see the same pixels.
+    """
+    frames = np.asarray(frames)
+    if frames.shape[1:3] == (size, size):
+        return np.ascontiguousarray(frames)
+    out = np.empty((len(frames), size, size, 3), np.uint8)
+    for i, frame in enumerate(frames):
+        out[i] = cv2.resize(frame, (size, size), interpolation=cv2.INTER_AREA)
+    return out
 
 
 class ImageTower(nn.Module):
@@ -145,13 +178,16 @@ class ImageTower(nn.Module):
         self.config = config
         layers, c_in = [], 3
         for i, c_out in enumerate(config.channels):
-            k = 5 if i == 0 else 3
-            conv = nn.Conv2d(c_in, c_out, k, stride=2, padding=k // 2)
+            if i == 0 and config.stem_stride == 4:
+                conv = nn.Conv2d(c_in, c_out, 4, stride=4)  # non-overlapping 4x4 patches
+            else:
+                k = 5 if i == 0 else 3
+                conv = nn.Conv2d(c_in, c_out, k, stride=2, padding=k // 2)
             # GroupNorm: faster, steadier training than none, and no running statistics
             layers += [conv, nn.GroupNorm(min(8, c_out), c_out), nn.GELU()]
             c_in = c_out
         self.trunk = nn.Sequential(*layers)
-        side = config.image_size // 16
+        side = config.image_size // config.downsampling
         flat = c_in * side * side
         self.views = nn.ModuleList(
             nn.Sequential(nn.Flatten(), nn.Linear(flat, config.view_dim), nn.GELU())
@@ -163,11 +199,17 @@ class ImageTower(nn.Module):
     def preprocess(self, images: torch.Tensor) -> torch.Tensor:
         """uint8 ``(n, V, H, W, 3)`` -> float ``(n, V, 3, S, S)`` at ``image_size``, scaled."""
         n, v, h, w, _ = images.shape
-        x = images.permute(0, 1, 4, 2, 3).reshape(n * v, 3, h, w).float()
         s = self.config.image_size
-        if (h, w) != (s, s):
-            x = F.interpolate(x, size=(s, s), mode="area")
-        return ((x / 255.0 - 0.5) / 0.25).reshape(n, v, 3, s, s)
+        frames = images.reshape(n * v, h, w, 3)
+        if images.device.type == "cpu" and (h, w) != (s, s):
+            # the calibration's resampling (area_resize), ~2x faster than torch's on floats
+            x = torch.from_numpy(area_resize(frames.numpy(), s)).permute(0, 3, 1, 2).float()
+        else:
+            x = frames.permute(0, 3, 1, 2).float()
+            if (h, w) != (s, s):
+                x = F.interpolate(x, size=(s, s), mode="area")
+        # (x / 255 - 0.5) / 0.25, in place
+        return x.mul_(4.0 / 255.0).sub_(2.0).contiguous().reshape(n, v, 3, s, s)
 
     def forward_preprocessed(self, x: torch.Tensor) -> torch.Tensor:
         """Embeddings ``(n, embed_dim)`` (not normalized) of :meth:`preprocess` output."""

@@ -77,14 +77,16 @@ from __future__ import annotations
 import copy
 import math
 import numbers
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future
 from dataclasses import asdict, dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from evovla_sb3.errors import EvoVLAError, InvalidConfigError
+from evovla_sb3.rewards.threads import REWARD_THREADS, worker
 
 __all__ = ["LongHorizonMemory", "MemoryConfig", "MemoryInputError", "sinusoidal_encoding"]
 
@@ -182,10 +184,17 @@ class LongHorizonMemory(nn.Module):
         config: :class:`MemoryConfig` (defaults when None).
         seed: seeds the weight init (local generator; module doc, "Determinism").
         device: torch device of weights and stores.
+        threads: torch intra-op threads of the gradient-step worker, int >= 1 or None for
+            torch's default (:mod:`~evovla_sb3.rewards.threads`: why 1).
     """
 
     def __init__(
-        self, n_envs: int, config: MemoryConfig | None = None, seed: int = 0, device="cpu"
+        self,
+        n_envs: int,
+        config: MemoryConfig | None = None,
+        seed: int = 0,
+        device="cpu",
+        threads: int | None = REWARD_THREADS,
     ):
         super().__init__()
         self.config = config if config is not None else MemoryConfig()
@@ -228,17 +237,22 @@ class LongHorizonMemory(nn.Module):
         self._graph_steps = 0  # steps since the last cut
         self._losses: list[torch.Tensor] = []  # un-stepped losses of this BPTT window
         # a closed window's backward pass and Adam step run here, overlapping the env step
-        self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="lhm-update")
+        self._worker = worker("lhm-update", threads)
         self._pending_update: Future | None = None
+        self._pe_table: torch.Tensor | None = None  # sinusoidal encodings of ages 0, 1, ...
 
     # ------------------------------------------------------------------ inputs
     def _tensor(self, name: str, x, shape: tuple[int, ...]) -> torch.Tensor:
-        dev = self.items.device
-        t = x.detach() if isinstance(x, torch.Tensor) else torch.as_tensor(x)
-        t = t.to(device=dev, dtype=torch.float32)
+        if isinstance(x, torch.Tensor):
+            t = x.detach().to(device=self.items.device, dtype=torch.float32)
+            finite = bool(torch.isfinite(t).all())
+        else:  # checked in numpy: a third of the cost of the torch check on small inputs
+            a = np.asarray(x, dtype=np.float32)
+            finite = bool(np.isfinite(a).all())
+            t = torch.from_numpy(a).to(self.items.device)
         if tuple(t.shape) != shape:
             raise MemoryInputError(f"{name} has shape {tuple(t.shape)}; expected {shape}")
-        if not torch.all(torch.isfinite(t)):
+        if not finite:
             raise MemoryInputError(f"{name} holds NaN or infinite values; all must be finite")
         return t
 
@@ -282,6 +296,15 @@ class LongHorizonMemory(nn.Module):
         self.uses[rows, slot] = 0.0
         return slot
 
+    def _age_encoding(self, age: torch.Tensor) -> torch.Tensor:
+        """:func:`sinusoidal_encoding` of ``age`` looked up in a table grown on demand."""
+        needed = int(age.max()) + 1
+        if self._pe_table is None or len(self._pe_table) < needed:
+            size = max(needed, 2 * (0 if self._pe_table is None else len(self._pe_table)), 256)
+            ages = torch.arange(size, device=self.items.device)
+            self._pe_table = sinusoidal_encoding(ages, self.config.dim)
+        return self._pe_table[age]
+
     # ------------------------------------------------------------------ API
     def step(self, latent, r_base) -> dict:
         """One memory step for every env; see the module doc for every quantity.
@@ -309,7 +332,7 @@ class LongHorizonMemory(nn.Module):
         valid = self.valid.clone()
         age = self.t.unsqueeze(1) - self.timestamps
         q = self.w_q(x)
-        k = self.w_k(mem + sinusoidal_encoding(age, d))
+        k = self.w_k(mem + self._age_encoding(age))
         v = self.w_v(mem)
         scores = torch.einsum("nd,nld->nl", q, k) / math.sqrt(d)
         scores = scores.masked_fill(~valid, -math.inf)

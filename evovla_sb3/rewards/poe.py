@@ -33,8 +33,10 @@ Rewards (per env ``i``), with the prediction made *before* the update on this st
   same scalar for every env (0 on the first step and whenever no update runs).
 
 Overlap: each update's batch loss is computed in :meth:`PoseCuriosity.step` (so ``L_F`` and
-``r_base`` are exact), and its backward pass and Adam step run in a worker thread while the caller
-steps the envs; the next :meth:`~PoseCuriosity.step` (or ``state_dict``) waits for it first.
+``r_base`` are exact), and its backward pass and Adam step run in a worker thread, started by
+:meth:`~PoseCuriosity.launch` once the caller has finished the step's other reward work (so it
+overlaps the env step, not the memory's step); the next :meth:`~PoseCuriosity.step` (or
+``state_dict``) launches it if nobody did and waits for it first.
 Every operation runs in the same order as a serial update, so results are identical; only the
 wall time of the gradient step is hidden (torch releases the GIL). Read the models' weights
 after :meth:`PoseCuriosity.wait`.
@@ -51,7 +53,7 @@ from __future__ import annotations
 
 import copy
 import math
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -60,6 +62,7 @@ from torch import nn
 
 from evovla_sb3.errors import InvalidConfigError
 from evovla_sb3.rewards.pose import InvalidPoseError
+from evovla_sb3.rewards.threads import REWARD_THREADS, worker
 
 Z_DIM = 6
 A_DIM = 7
@@ -216,9 +219,17 @@ class PoseCuriosity:
         config: :class:`POEConfig` (defaults when None).
         seed: seeds the weight init and the replay sampling (module doc, "Determinism").
         device: torch device of the models (the replay stays in host memory).
+        threads: torch intra-op threads of the gradient-step worker, int >= 1 or None for
+            torch's default (:mod:`~evovla_sb3.rewards.threads`: why 1).
     """
 
-    def __init__(self, config: POEConfig | None = None, seed: int = 0, device="cpu"):
+    def __init__(
+        self,
+        config: POEConfig | None = None,
+        seed: int = 0,
+        device="cpu",
+        threads: int | None = REWARD_THREADS,
+    ):
         self.config = config if config is not None else POEConfig()
         if not isinstance(self.config, POEConfig):
             raise InvalidConfigError(f"config={config!r} must be a POEConfig or None")
@@ -251,8 +262,9 @@ class PoseCuriosity:
         self.loss_forward_bar: float | None = None
         self.num_updates = 0
         # the backward pass and Adam step of the last update run here, overlapping the env step
-        self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="poe-update")
+        self._worker = worker("poe-update", threads)
         self._pending: Future | None = None
+        self._deferred: torch.Tensor | None = None  # a batch loss whose backward is not started
 
     # ------------------------------------------------------------------ inputs
     @staticmethod
@@ -296,7 +308,7 @@ class PoseCuriosity:
             lf_sum += float(loss_f.detach())
             li_sum += float(loss_i.detach())
             self.num_updates += 1
-            self._pending = self._worker.submit(self._descend, loss)
+            self._deferred = loss
             if _ + 1 < cfg.updates_per_step:
                 self.wait()  # the next batch loss needs these weights
         k = cfg.updates_per_step
@@ -307,8 +319,19 @@ class PoseCuriosity:
         loss.backward()
         self.optimizer.step()
 
+    def launch(self) -> None:
+        """Start the last :meth:`step`'s gradient step in the worker thread (see "Overlap").
+
+        Call it right before the env step it should overlap; :meth:`wait` (and so the next
+        :meth:`step`) launches it first when nobody did.
+        """
+        if self._deferred is not None:
+            loss, self._deferred = self._deferred, None
+            self._pending = self._worker.submit(self._descend, loss)
+
     def wait(self) -> None:
-        """Finish the gradient step started by the last :meth:`step` (see "Overlap")."""
+        """Finish the gradient step of the last :meth:`step` (see "Overlap")."""
+        self.launch()
         if self._pending is not None:
             pending, self._pending = self._pending, None
             pending.result()

@@ -33,6 +33,15 @@ updated at every step, active or not; before step ``m`` of an episode it is the 
 4. ``u_kappa(t) > theta`` (the raw score is high *now*, 0.7 by default, the HR threshold), so
    progress that has stalled below the "completed" level does not pass a stage.
 
+Lookahead (``lookahead``, default 1): conditions 3 and 4 are also checked for the next
+``lookahead`` stages, each on its own EMA history; when one of them holds for stage
+``kappa + j``, the tracker moves past it (``kappa += j + 1``): the stages are sequential, so the
+completion of a later stage implies the earlier ones. Without it, a stage whose completion the
+scorer misses (a score that peaks for fewer steps than the gate needs) stalls the tracker for the
+rest of the episode: on Stack, 3 of 12 held-out expert episodes stopped at stage 0 or 2 with the
+shipped evaluator, and those 3 reached the last stage with lookahead 1. ``r_stage`` and the window
+sum stay those of the stage active when the step was scored.
+
 Why the stage's own history and not a window restarted at the advance: a stage's score is high
 from its completion until the next stage completes (what its text describes is left behind
 then). A window restarted at each advance makes every stage wait ``m`` steps, so on stages
@@ -42,8 +51,9 @@ passes a stage ~4 steps (alpha = 0.05) after its score rises, and catches up whe
 
 Consequences worth knowing (asserted in the tests): a constant high score from the start looks
 like progress while the EMA warms up from 0: with alpha = 0.05 and u = 0.9 for every stage, the
-gate passes one stage per step from step 8 (window sum 0.303) to step 21 (0.156) and then never
-again (the sum falls as 0.303 * 0.95^(t-8)). A scorer that rates every stage high is degenerate
+strict gate (``lookahead=0``) passes one stage per step from step 8 (window sum 0.303) to step 21
+(0.156) and then never again (the sum falls as 0.303 * 0.95^(t-8)); with the default lookahead
+two stages per step, through step 17. A scorer that rates every stage high is degenerate
 (its Hallucination Rate shows it); real evaluators rate one stage at a time. Scores oscillating
 0.95 / 0.05 from the start also pass stages during the warm-up, but once the EMA has settled an
 oscillating score never advances, and neither does a constant low one. The warm-up is kept on
@@ -157,6 +167,11 @@ class SARConfig:
             exceed this to advance, in [0, 1). Default 0.15.
         theta: the active stage's raw score must exceed this at the advance step, in [0, 1);
             the same "high score" threshold as the Hallucination Rate. Default 0.7.
+        lookahead: how many stages past the active one the gate also checks, an int >= 0. When
+            the gate fires for stage ``kappa + j`` (``j <= lookahead``), the tracker moves past it
+            (stages are sequential: completing one implies the ones before it). Default 1, so a
+            stage whose completion the scorer missed does not stall the tracker for good; 0 is
+            the strict one-stage gate.
         smoothing: True applies the EMA; False is the no-smoothing ablation (``u_bar = u``).
             Default True.
         use_hard_negatives: True uses ``max(s-, s_h)`` as the rival similarity; False is the
@@ -169,6 +184,7 @@ class SARConfig:
     min_dwell: int = 1
     gate_threshold: float = 0.15
     theta: float = 0.7
+    lookahead: int = 1
     smoothing: bool = True
     use_hard_negatives: bool = True
 
@@ -205,6 +221,16 @@ class SARConfig:
                 f"{self.min_dwell!r}; the default 1 allows one advance per step"
             )
         self.min_dwell = int(self.min_dwell)
+        if (
+            isinstance(self.lookahead, bool)
+            or not isinstance(self.lookahead, numbers.Integral)
+            or self.lookahead < 0
+        ):
+            raise InvalidConfigError(
+                f"SARConfig.lookahead must be an int >= 0, got {self.lookahead!r}; the default 1 "
+                "also checks the next stage, 0 only the active one"
+            )
+        self.lookahead = int(self.lookahead)
         self.gate_threshold = _unit_threshold(
             "SARConfig.gate_threshold", self.gate_threshold, "the default is 0.15 (a window sum)"
         )
@@ -340,19 +366,23 @@ class StageTracker:
         self.dwell = np.minimum(self.dwell + 1, cfg.window)
 
         window_sum = cur - self.hist[rows, 0, k]
-        advanced = (
-            (self.count >= cfg.window)
-            & (self.dwell >= cfg.min_dwell)
-            & (window_sum > cfg.gate_threshold)
-            & (u_kappa > cfg.theta)
-            & ~self.finished
-        )
-        last = k == self.num_stages - 1
-        self.finished |= advanced & last
+        # the gate for the active stage and the next `lookahead` ones (capped at the last)
+        ahead = np.minimum(k[:, None] + np.arange(cfg.lookahead + 1), self.num_stages - 1)
+        sums = self.u_bar[rows[:, None], ahead] - self.hist[rows[:, None], 0, ahead]
+        fires = (sums > cfg.gate_threshold) & (u[rows[:, None], ahead] > cfg.theta)
+        ready = (self.count >= cfg.window) & (self.dwell >= cfg.min_dwell) & ~self.finished
+        advanced = ready & fires.any(axis=1)
+        # past the furthest stage that fired
+        passed = ahead[rows, cfg.lookahead - np.argmax(fires[:, ::-1], axis=1)]
+        last = advanced & (passed == self.num_stages - 1)
+        self.finished |= last
         moved = advanced & ~last
         if np.any(moved):
-            self.kappa[moved] += 1
+            self.kappa[moved] = passed[moved] + 1
             self.dwell[moved] = 0
+        if np.any(last):  # the last stage's completion: kappa stays on it
+            self.kappa[last] = self.num_stages - 1
+            self.dwell[last] = 0
 
         return {
             "r_stage": r_stage,

@@ -10,12 +10,17 @@ Paper eq. 1 (DESIGN section 5)::
 the one order both the VecEnv wrapper and the gymnasium wrapper stack follow:
 
 1. SAR scores the frames the step produced (one scorer call for the batch) -> ``r_stage``,
-   the new ``kappa`` and the image embeddings;
+   the new ``kappa`` and the image embeddings; LHM trains on this step's SAR window sum (the
+   target of its last prediction);
 2. POE scores the transition ``z_t -> z_{t+1}`` of each env's *previously* active stage's
    target -> ``r_cur``, ``r_base``; then records ``z`` for the (possibly new) active target;
-3. LHM trains on this step's SAR window sum (the target of its last prediction), steps on the
-   embeddings with ``r_base`` -> ``r_prog`` and the context tokens;
+3. LHM steps on the embeddings with ``r_base`` -> ``r_prog`` and the context tokens;
 4. :func:`combine`.
+
+The gradient steps run in worker threads where they overlap other work: the memory's (every
+``bptt_steps`` steps) during step 2, the world models' during the caller's next env step. The
+reward models run their ops on one torch thread (``ShapingConfig.torch_threads``,
+:mod:`~evovla_sb3.rewards.threads`).
 
 Ablations (paper Table 3): ``no_hard_negatives`` (SAR rival is ``s-`` only; train the evaluator
 with ``evovla calibrate --no-hard-negatives`` for the full ablation), ``no_smoothing`` (no EMA),
@@ -38,6 +43,7 @@ from evovla_sb3.rewards.memory import MemoryConfig
 from evovla_sb3.rewards.poe import POEConfig
 from evovla_sb3.rewards.sar import SARConfig
 from evovla_sb3.rewards.terms import CuriosityTerm, ProgressTerm, StageTerm, relative_pose_batch
+from evovla_sb3.rewards.threads import REWARD_THREADS, check_threads
 
 __all__ = ["ABLATIONS", "TERM_KEYS", "EvoVLAShaping", "ShapingConfig", "check_rho", "combine"]
 
@@ -89,6 +95,9 @@ class ShapingConfig:
             set to the scorer's embedding size when the shaping is built.
         seed: seeds the world models and the memory, int >= 0.
         device: torch device of the world models and memory (the scorer has its own).
+        torch_threads: torch intra-op threads of the reward models (scorer call, world models,
+            memory), int >= 1, or None to keep torch's setting; default 1
+            (:mod:`~evovla_sb3.rewards.threads`: their ops are too small to share).
     """
 
     rho: float = 0.6
@@ -97,9 +106,11 @@ class ShapingConfig:
     memory: MemoryConfig | None = field(default_factory=MemoryConfig)
     seed: int = 0
     device: str = "cpu"
+    torch_threads: int | None = REWARD_THREADS
 
     def __post_init__(self) -> None:
         self.rho = check_rho(self.rho)
+        self.torch_threads = check_threads(self.torch_threads)
         for name, cls in (("sar", SARConfig), ("poe", POEConfig), ("memory", MemoryConfig)):
             value = getattr(self, name)
             if value is None and name != "sar":
@@ -146,6 +157,7 @@ class ShapingConfig:
             "memory": None if self.memory is None else dataclasses.asdict(self.memory),
             "seed": int(self.seed),
             "device": str(self.device),
+            "torch_threads": self.torch_threads,
         }
 
     @classmethod
@@ -172,7 +184,7 @@ class ShapingConfig:
                 )
             return klass(**value)
 
-        kwargs = {k: data[k] for k in ("rho", "seed", "device") if k in data}
+        kwargs = {k: data[k] for k in ("rho", "seed", "device", "torch_threads") if k in data}
         return cls(
             sar=sub("sar", SARConfig) or SARConfig(),
             poe=sub("poe", POEConfig),
@@ -207,16 +219,19 @@ class EvoVLAShaping:
         cfg = self.config
         self.n_envs = int(n_envs)
         self.scorer = scorer
-        self.stage = StageTerm(scorer, dictionary, self.n_envs, cfg.sar)
-        self.curiosity = (
-            None
-            if cfg.poe is None
-            else CuriosityTerm(self.n_envs, cfg.poe, seed=cfg.seed, device=cfg.device)
-        )
+        threads = cfg.torch_threads
+        self.stage = StageTerm(scorer, dictionary, self.n_envs, cfg.sar, threads=threads)
+        self.curiosity = None
+        if cfg.poe is not None:
+            self.curiosity = CuriosityTerm(
+                self.n_envs, cfg.poe, seed=cfg.seed, device=cfg.device, threads=threads
+            )
         self.progress = None
         if cfg.memory is not None:
             mem = dataclasses.replace(cfg.memory, input_dim=int(scorer.embed_dim))
-            self.progress = ProgressTerm(self.n_envs, mem, seed=cfg.seed, device=cfg.device)
+            self.progress = ProgressTerm(
+                self.n_envs, mem, seed=cfg.seed, device=cfg.device, threads=threads
+            )
         text = instruction if instruction is not None else dictionary.task_description
         self.instruction = scorer.encode_texts([text])[0]
 
@@ -251,6 +266,12 @@ class EvoVLAShaping:
                 z, ok = self._z(rows, [self.stage.target(i) for i in rows], read)
                 self.curiosity.observe(z, ok)
 
+    def wait(self) -> None:
+        """Finish the gradient steps still running in the background (before reading weights)."""
+        for term in (self.curiosity, self.progress):
+            if term is not None:
+                term.wait()
+
     # ------------------------------------------------------------------ step
     def step(self, images, actions, rewards, read_next: PoseReader | None) -> dict:
         """One env step of every env: terms, combined reward and the policy's extra inputs.
@@ -271,6 +292,9 @@ class EvoVLAShaping:
         n = self.n_envs
         target_before = [self.stage.target(i) for i in range(n)]
         sar = self.stage.step(images)
+        if self.progress is not None:
+            # its gradient step (every bptt_steps) runs in the background while POE steps
+            self.progress.learn(sar["window_sum"])
         out = {
             "reward_extrinsic": np.asarray(rewards, np.float64).reshape(n),
             "reward_stage": sar["r_stage"],
@@ -301,10 +325,12 @@ class EvoVLAShaping:
         r_prog = np.zeros(n)
         out["progress_gate"] = np.full(n, np.nan)
         if self.progress is not None:
-            mem = self.progress.step(sar["embedding"], r_base, sar["window_sum"])
+            mem = self.progress.step(sar["embedding"], r_base)
             r_prog = mem["r_prog"]
             out["progress_gate"] = mem["progress_gate"]
             out["memory"], out["memory_mask"] = mem["context"], mem["mask"]
+        if self.curiosity is not None:
+            self.curiosity.launch()  # its gradient step overlaps the env step, not the memory's
         shaped, intrinsic = combine(
             out["reward_extrinsic"], sar["r_stage"], r_cur, r_prog, self.config.rho
         )

@@ -29,6 +29,7 @@ from evovla_sb3.rewards.memory import LongHorizonMemory, MemoryConfig
 from evovla_sb3.rewards.poe import POEConfig, PoseCuriosity
 from evovla_sb3.rewards.pose import relative_pose
 from evovla_sb3.rewards.sar import SARConfig, StageCountMismatchError, StageTracker
+from evovla_sb3.rewards.threads import REWARD_THREADS, check_threads, intra_op_threads
 
 __all__ = ["CuriosityTerm", "ProgressTerm", "StageTerm", "relative_pose_batch"]
 
@@ -43,6 +44,8 @@ class StageTerm:
         config: :class:`~evovla_sb3.rewards.sar.SARConfig` (defaults when None).
         tracker: an existing tracker to continue (e.g. restored from a checkpoint); its stage
             count must match the dictionary's.
+        threads: torch intra-op threads of the scorer call, int >= 1 or None for torch's
+            setting (:mod:`~evovla_sb3.rewards.threads`: why 1).
     """
 
     def __init__(
@@ -52,8 +55,10 @@ class StageTerm:
         n_envs: int,
         config: SARConfig | None = None,
         tracker: StageTracker | None = None,
+        threads: int | None = REWARD_THREADS,
     ) -> None:
         self.scorer, self.dictionary = scorer, dictionary
+        self.threads = check_threads(threads)
         self.config = config if config is not None else SARConfig()
         if tracker is not None and tracker.num_stages != dictionary.num_stages:
             source = f" ({dictionary.source})" if dictionary.source else ""
@@ -82,7 +87,8 @@ class StageTerm:
         Returns the tracker's dict (``r_stage``, ``u_kappa``, ``kappa_scored``, ``kappa``,
         ``advanced``) plus ``u`` ``(n, K)`` and ``embedding`` ``(n, D)``.
         """
-        sims, embedding = self.scorer.similarities(images, self.dictionary)
+        with intra_op_threads(self.threads):
+            sims, embedding = self.scorer.similarities(images, self.dictionary)
         u = self.config.scores(sims)
         out = self.tracker.step(u)
         out["u"], out["embedding"] = u, embedding
@@ -116,6 +122,8 @@ class CuriosityTerm:
         config: :class:`~evovla_sb3.rewards.poe.POEConfig` (defaults when None).
         seed: seeds the world models and their replay.
         device: torch device of the world models.
+        threads: torch intra-op threads of the world models, int >= 1 or None for torch's
+            setting (:mod:`~evovla_sb3.rewards.threads`: why 1).
     """
 
     def __init__(
@@ -124,9 +132,11 @@ class CuriosityTerm:
         config: POEConfig | None = None,
         seed: int = 0,
         device: str | torch.device = "cpu",
+        threads: int | None = REWARD_THREADS,
     ) -> None:
         self.n_envs = int(n_envs)
-        self.model = PoseCuriosity(config, seed=seed, device=device)
+        self.threads = check_threads(threads)
+        self.model = PoseCuriosity(config, seed=seed, device=device, threads=self.threads)
         self.config = self.model.config
         self.z_prev = np.zeros((self.n_envs, 6))
         self.has_prev = np.zeros(self.n_envs, dtype=bool)
@@ -152,12 +162,21 @@ class CuriosityTerm:
         out.update(loss_forward=np.nan, loss_forward_bar=np.nan, loss_inverse=np.nan)
         if ok.any():
             actions = np.asarray(actions, dtype=np.float32).reshape(self.n_envs, -1)
-            res = self.model.step(self.z_prev[ok], actions[ok], np.asarray(z_next)[ok])
+            with intra_op_threads(self.threads):
+                res = self.model.step(self.z_prev[ok], actions[ok], np.asarray(z_next)[ok])
             for k in ("r_cur", "r_cur_raw", "r_base"):
                 out[k][ok] = res[k]
             for k in ("loss_forward", "loss_forward_bar", "loss_inverse"):
                 out[k] = res[k]
         return out
+
+    def launch(self) -> None:
+        """Start the world models' gradient step in the background (overlapping the env step)."""
+        self.model.launch()
+
+    def wait(self) -> None:
+        """Finish the world models' gradient step still running in the background."""
+        self.model.wait()
 
     def reset(self, mask: np.ndarray | None = None) -> None:
         """Forget the previous pose of envs in ``mask`` (the world models are shared)."""
@@ -174,6 +193,8 @@ class ProgressTerm:
             the scorer's embedding size (checked by the shaping that builds this term).
         seed: seeds the memory's weights.
         device: torch device of the memory.
+        threads: torch intra-op threads of the memory, int >= 1 or None for torch's setting
+            (:mod:`~evovla_sb3.rewards.threads`: why 1).
     """
 
     def __init__(
@@ -182,22 +203,34 @@ class ProgressTerm:
         config: MemoryConfig | None = None,
         seed: int = 0,
         device: str | torch.device = "cpu",
+        threads: int | None = REWARD_THREADS,
     ) -> None:
-        self.memory = LongHorizonMemory(n_envs, config, seed=seed, device=device)
+        self.threads = check_threads(threads)
+        self.memory = LongHorizonMemory(
+            n_envs, config, seed=seed, device=device, threads=self.threads
+        )
         self.config = self.memory.config
         self.n_envs = int(n_envs)
         self.last_loss = float("nan")
 
-    def step(self, latent, r_base, progress) -> dict[str, np.ndarray]:
-        """Train on this step's progress signal (the SAR window sum: the target of the previous
-        prediction), then run
-        one memory step on the new ``latent`` ``(n, D)`` with ``r_base`` ``(n,)``.
+    def learn(self, progress) -> float:
+        """Train on this step's progress signal ``(n,)`` (the SAR window sum: the target of the
+        previous prediction); a closed BPTT window's gradient step starts in the background."""
+        with intra_op_threads(self.threads):
+            self.last_loss = self.memory.learn(np.asarray(progress, np.float32))
+        return self.last_loss
+
+    def step(self, latent, r_base, progress=None) -> dict[str, np.ndarray]:
+        """:meth:`learn` on ``progress`` (unless None: already learned), then one memory step on
+        the new ``latent`` ``(n, D)`` with ``r_base`` ``(n,)``.
 
         Returns ``r_prog``, ``progress_gate``, ``gate`` ``(n,)``, ``context`` ``(n, K, d)``
         float32 and ``mask`` ``(n, K)`` bool, as numpy arrays.
         """
-        self.last_loss = self.memory.learn(torch.as_tensor(np.asarray(progress, np.float32)))
-        res = self.memory.step(np.asarray(latent, np.float32), np.asarray(r_base, np.float32))
+        if progress is not None:
+            self.learn(progress)
+        with intra_op_threads(self.threads):
+            res = self.memory.step(np.asarray(latent, np.float32), np.asarray(r_base, np.float32))
         return {
             "r_prog": res["r_prog"].cpu().numpy().astype(np.float64),
             "progress_gate": res["progress_gate"].cpu().numpy().astype(np.float64),
@@ -205,6 +238,10 @@ class ProgressTerm:
             "context": res["context"].cpu().numpy().astype(np.float32),
             "mask": res["mask"].cpu().numpy(),
         }
+
+    def wait(self) -> None:
+        """Finish the memory's gradient step still running in the background."""
+        self.memory.wait()
 
     def empty_context(self) -> tuple[np.ndarray, np.ndarray]:
         """The ``(context, mask)`` of an env at its episode start: zeros, all False."""

@@ -67,7 +67,8 @@ class StageDictionary:
         targets: optional target object name per stage (``None`` where unknown).
         boundaries: optional per-demonstration stage end steps (see the module docstring).
         events: optional physical-event label per stage (offline discovery writes them, and
-            uses them to segment new demonstrations into these stages).
+            uses them to segment new demonstrations into these stages); a stage made of a run
+            of repeated events joins their labels with ``|`` (``"arrive|arrive"``).
         source: file the dictionary was loaded from, if any (used in error messages).
     """
 

@@ -4,7 +4,8 @@ Deterministic and network-free (the default backend). For each demonstration it 
 physical events of :mod:`evovla_sb3.stages.events`; the most common event sequence across
 demonstrations becomes the stage list (minimal-sufficient: one stage per event that recurs in the
 same place), every demonstration is aligned to it by global sequence alignment (extra events
-merge into the next stage, a missing one is interpolated), and each stage gets a triplet whose
+merge into the next stage, a missing one is interpolated), consecutive events that would read
+the same become one stage (:func:`merge_repeats`), and each stage gets a triplet whose
 hard negative differs from the positive in exactly one clause and whose negative shares none.
 Wording is spatial and contact-based, never colour or texture: objects are named by the task's
 object names.
@@ -22,6 +23,7 @@ from evovla_sb3.stages.dictionary import StageDictionary, Triplet
 from evovla_sb3.stages.events import Event, detect_events
 
 MATCH, MISMATCH, GAP = 2.0, -1.0, -1.0  # alignment scores
+RUN_SEP = "|"  # joins the event labels of a stage that merged a run of repeated events
 
 
 def _name(obj: str | None) -> str:
@@ -142,11 +144,52 @@ def aligned_ends(events: list[Event], reference: Sequence[str]) -> list[int] | N
     return out
 
 
+def expand(entries: Sequence[str]) -> tuple[list[str], list[int]]:
+    """A dictionary's per-stage event entries -> the event labels and each stage's first one.
+
+    A stage that merged a run of events (:func:`merge_repeats`) carries their labels joined by
+    ``RUN_SEP``; alignment needs them all, the stage ends at the first.
+    """
+    labels, firsts = [], []
+    for entry in entries:
+        firsts.append(len(labels))
+        labels.extend(entry.split(RUN_SEP))
+    return labels, firsts
+
+
+def stage_ends(event_ends: Sequence[int], firsts: Sequence[int]) -> list[int]:
+    """Each stage's end out of its events' ends: the first event's; the last stage's is the
+    demonstration's end."""
+    ends = [int(event_ends[k]) for k in firsts]
+    ends[-1] = int(event_ends[-1])
+    return ends
+
+
 def segment(
     demo: Demo, reference: Sequence[str], object_names: tuple[str, ...]
 ) -> list[int] | None:
-    """Segment a demonstration into the stages of a discovered event sequence."""
-    return aligned_ends(detect_events(demo, object_names), reference)
+    """Segment a demonstration into the stages of a discovered event sequence (a dictionary's
+    ``events``)."""
+    labels, firsts = expand(reference)
+    ends = aligned_ends(detect_events(demo, object_names), labels)
+    return None if ends is None else stage_ends(ends, firsts)
+
+
+def merge_repeats(triplets: Sequence[Triplet]) -> list[list[int]]:
+    """Runs of consecutive events whose stages read the same: ``[[0], [1, 2, 3], [4], ...]``.
+
+    A demonstration's approach can end in several ``arrive`` events with the same description
+    ("gripper 3 to 10 cm above the bar A"); as separate stages the tracker could not tell them
+    apart, and a policy hovering there would complete all of them. One stage per run, ending at
+    its first event: from then on the frames already match its text.
+    """
+    runs: list[list[int]] = []
+    for k, triplet in enumerate(triplets):
+        if runs and triplets[runs[-1][0]] == triplet:
+            runs[-1].append(k)
+        else:
+            runs.append([k])
+    return runs
 
 
 def discover_offline(
@@ -169,22 +212,24 @@ def discover_offline(
     labels = [tuple(e.label for e in ev) for ev in events]
     reference, _ = Counter(labels).most_common(1)[0]
     exemplar = events[labels.index(reference)]
-    triplets = [
+    described = [
         describe(
             ev, exemplar[k - 1] if k else None, exemplar[k + 1] if k + 1 < len(exemplar) else None
         )
         for k, ev in enumerate(exemplar)
     ]
+    runs = merge_repeats(described)
+    firsts = [run[0] for run in runs]
     boundaries = {}
     for demo, ev in zip(demos, events, strict=True):
         ends = aligned_ends(ev, reference)
         if ends is not None:
-            boundaries[f"episode_{demo.index:04d}"] = ends
+            boundaries[f"episode_{demo.index:04d}"] = stage_ends(ends, firsts)
     return StageDictionary(
         task_name=task_name,
         task_description=task_description,
-        triplets=triplets,
-        targets=[ev.obj for ev in exemplar],
+        triplets=[described[k] for k in firsts],
+        targets=[exemplar[k].obj for k in firsts],
         boundaries=boundaries,
-        events=list(reference),
+        events=[RUN_SEP.join(reference[k] for k in run) for run in runs],
     )

@@ -4,7 +4,8 @@ All four run over the triplets only, never over ``task_description``:
 
 - mutual exclusivity: positive and negative must not be able to hold together (identical texts or
   a shared clause fail), and the hard negative must differ from both (a near miss differs from
-  the positive by at least one predicate, so it may share the positive's other clauses);
+  the positive by at least one predicate, so it may share the positive's other clauses); a
+  stage's positive must differ from the previous stage's (else no score can separate them);
 - minimum stage length: in every demonstration in ``boundaries`` each stage lasts at least
   ``min_stage_length`` frames (6 in the paper), to avoid over-segmentation;
 - appearance words: colour/texture/appearance words ("red", "shiny", ...) are rejected; predicates
@@ -103,6 +104,16 @@ def check_mutual_exclusivity(d: StageDictionary) -> list[Problem]:
                     "identical predicates; a near miss must differ by at least one predicate",
                     "change exactly one predicate of the positive "
                     "(e.g. 'cube lifted' -> 'cube still on the table')",
+                )
+            )
+        if k and pos and set(pos) == set(clauses(d.triplets[k - 1].positive)):
+            problems.append(
+                Problem(
+                    stage,
+                    "positive",
+                    f"reads the same as stage_{k - 1}'s, so the tracker cannot tell when one "
+                    "ends and the next is done",
+                    f"merge it into stage_{k - 1}, or say what changes between the two",
                 )
             )
         if hard and set(hard) == set(neg):

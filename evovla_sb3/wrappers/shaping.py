@@ -203,6 +203,7 @@ class PoseCuriosity(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if info.get("stage_advanced"):
             z_next = self._z(obs, info, self._target(info, "stage"))
         self.term.observe(z_next)
+        self.term.launch()  # the world models' gradient step overlaps what runs next
         return obs, reward, terminated, truncated, info
 
 
