@@ -201,23 +201,27 @@ def test_constant_high_score_passes_warmup_stages_then_stalls():
 
 
 def test_lookahead_passes_a_stage_the_scorer_missed():
-    # alpha = 1, window 2. Stage 0's score never rises (the scorer missed its completion);
-    # stage 1 scores 0.9 from t=3. At t=3 stage 1's own window sum u_1(3) - u_1(1) = 0.9 > 0.15
-    # and u_1 = 0.9 > theta: with lookahead 1 the tracker passes stages 0 and 1 (kappa 0 -> 2);
-    # the strict gate (lookahead 0) waits on stage 0 for good.
-    rows = [[[0.1, 0.0, 0.0]]] * 2 + [[[0.1, 0.9, 0.0]]] * 3
+    # alpha = 1, window 2. Stage 0 rises to 0.6 at t=2 (window sum 0.6 > 0.15) but never clears
+    # theta = 0.7, so the strict gate (lookahead 0) waits on it for good. Stage 1 scores 0.9 from
+    # t=3: its own window sum u_1(3) - u_1(1) = 0.9 > 0.15 and u_1 > theta, and the stage it
+    # skips has risen, so with lookahead 1 the tracker passes stages 0 and 1 (kappa 0 -> 2).
+    rows = [[[0.0, 0.0, 0.0]], [[0.6, 0.0, 0.0]]] + [[[0.6, 0.9, 0.0]]] * 3
     strict = StageTracker(1, 3, SARConfig(alpha=1.0, window=2, lookahead=0))
     assert not any(o["advanced"][0] for o in _run(strict, rows)) and strict.kappa[0] == 0
     tracker = StageTracker(1, 3, SARConfig(alpha=1.0, window=2))
     outs = _run(tracker, rows)
     assert [bool(o["advanced"][0]) for o in outs] == [False, False, True, False, False]
     assert outs[2]["kappa_scored"][0] == 0 and tracker.kappa[0] == 2
-    # r_stage and the window sum stay those of the stage active when scored (stage 0 at t=3)
+    # r_stage stays that of the stage active when scored (stage 0 at t=3: 0.6 - 0.6)
     assert outs[2]["r_stage"][0] == pytest.approx(0.0)
+    # a stage whose score never rose is not skipped: random motion spiking the next stage's
+    # score does not pass it
+    flat = StageTracker(1, 3, SARConfig(alpha=1.0, window=2))
+    spikes = [[[0.1, 0.0, 0.0]]] * 2 + [[[0.1, 0.9, 0.0]]] * 3
+    assert not any(o["advanced"][0] for o in _run(flat, spikes))
     # two stages ahead is out of reach of lookahead 1
     far = StageTracker(1, 3, SARConfig(alpha=1.0, window=2))
-    assert not any(o["advanced"][0] for o in _run(far, [[[0.1, 0.0, 0.9]]] * 4))
-
+    assert not any(o["advanced"][0] for o in _run(far, rows[:2] + [[[0.6, 0.0, 0.9]]] * 3))
 
 def test_constant_low_and_settled_oscillating_scores_never_advance():
     tracker = StageTracker(2, 3)

@@ -104,9 +104,10 @@ class CompactConfig:
     Args:
         image_size: side (px) both views are area-resized to before the trunk; 16..256.
         channels: output channels of the shared trunk's convs: the stem, then stride-2 3x3 convs.
-        stem_stride: the stem's stride: 4 (a 4x4 patchify kernel, the default: half the trunk's
-            cost at 64 px, measured with ``bench/shaping_overhead.py``) or 2 (a 5x5 kernel, the
-            checkpoints of earlier versions).
+        stem_stride: the stem's stride: 2 (a 5x5 kernel, the default and the shipped
+            checkpoints) or 4 (a 4x4 patchify kernel: the trunk costs ~0.55x, but on Stack the
+            tracker made 0.8 false advances per random-motion episode with it, against 0 with
+            the 5x5 stem).
         view_dim: width of each view's projection of the trunk features.
         embed_dim: output size; must equal the text tower's 384.
         num_views: camera views per env frame read (2: third-person, wrist).
@@ -115,8 +116,8 @@ class CompactConfig:
     """
 
     image_size: int = 64
-    channels: tuple[int, ...] = (32, 64, 64)
-    stem_stride: int = 4
+    channels: tuple[int, ...] = (16, 32, 64, 64)
+    stem_stride: int = 2
     view_dim: int = 160
     embed_dim: int = TEXT_DIM
     num_views: int = 2

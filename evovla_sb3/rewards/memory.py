@@ -333,7 +333,6 @@ class LongHorizonMemory(nn.Module):
         age = self.t.unsqueeze(1) - self.timestamps
         q = self.w_q(x)
         k = self.w_k(mem + self._age_encoding(age))
-        v = self.w_v(mem)
         scores = torch.einsum("nd,nld->nl", q, k) / math.sqrt(d)
         scores = scores.masked_fill(~valid, -math.inf)
         any_valid = valid.any(dim=1)
@@ -345,7 +344,8 @@ class LongHorizonMemory(nn.Module):
         sel_mask = torch.gather(valid, 1, idx)
         a_sel = torch.gather(a, 1, idx) * sel_mask
         w = a_sel / a_sel.sum(dim=1, keepdim=True).clamp_min(1e-12)
-        v_sel = torch.gather(v, 1, idx.unsqueeze(-1).expand(n, K, d))
+        # values of the selected items only (W_v is linear: the same as selecting W_v m_i)
+        v_sel = self.w_v(torch.gather(mem, 1, idx.unsqueeze(-1).expand(n, K, d)))
         h = torch.einsum("nk,nkd->nd", w, v_sel)
         g = torch.sigmoid(self.w_g(torch.cat([h, x], dim=-1))).squeeze(-1) * any_valid
         fused = (1 - g).unsqueeze(-1) * x + g.unsqueeze(-1) * h

@@ -34,13 +34,15 @@ updated at every step, active or not; before step ``m`` of an episode it is the 
    progress that has stalled below the "completed" level does not pass a stage.
 
 Lookahead (``lookahead``, default 1): conditions 3 and 4 are also checked for the next
-``lookahead`` stages, each on its own EMA history; when one of them holds for stage
-``kappa + j``, the tracker moves past it (``kappa += j + 1``): the stages are sequential, so the
-completion of a later stage implies the earlier ones. Without it, a stage whose completion the
-scorer misses (a score that peaks for fewer steps than the gate needs) stalls the tracker for the
-rest of the episode: on Stack, 3 of 12 held-out expert episodes stopped at stage 0 or 2 with the
-shipped evaluator, and those 3 reached the last stage with lookahead 1. ``r_stage`` and the window
-sum stay those of the stage active when the step was scored.
+``lookahead`` stages, each on its own EMA history; when they hold for stage ``kappa + j``, and
+every stage it skips has *risen* (met condition 3 at some step since ``kappa`` became active),
+the tracker moves past it (``kappa += j + 1``): the stages are sequential, so the completion of
+a later stage implies the earlier ones. This is the case of a stage whose score rose but peaked
+below ``theta`` while its window sum was high: the strict gate then stalls for the rest of the
+episode (on Stack, 3 of 12 held-out expert episodes stopped at stage 0 or 2 with an earlier
+evaluator; those 3 reached the last stage with lookahead 1). Requiring the skipped stage's rise
+keeps random motion, whose raw scores spike without a sustained rise, from skipping stages.
+``r_stage`` and the window sum stay those of the stage active when the step was scored.
 
 Why the stage's own history and not a window restarted at the advance: a stage's score is high
 from its completion until the next stage completes (what its text describes is left behind
@@ -294,6 +296,8 @@ class StageTracker:
         self.dwell = np.zeros(self.n_envs, dtype=np.int64)
         # True once the gate has passed the last stage (kappa stays at K - 1).
         self.finished = np.zeros(self.n_envs, dtype=bool)
+        # Per stage: its window sum exceeded the gate threshold since kappa became active.
+        self.rose = np.zeros((self.n_envs, self.num_stages), dtype=bool)
 
     # ------------------------------------------------------------------ validation helpers
     def _check_scores(self, u: Any) -> np.ndarray:
@@ -368,8 +372,12 @@ class StageTracker:
         window_sum = cur - self.hist[rows, 0, k]
         # the gate for the active stage and the next `lookahead` ones (capped at the last)
         ahead = np.minimum(k[:, None] + np.arange(cfg.lookahead + 1), self.num_stages - 1)
-        sums = self.u_bar[rows[:, None], ahead] - self.hist[rows[:, None], 0, ahead]
-        fires = (sums > cfg.gate_threshold) & (u[rows[:, None], ahead] > cfg.theta)
+        rising = (self.u_bar - self.hist[:, 0]) > cfg.gate_threshold  # condition 3, every stage
+        self.rose |= rising
+        fires = rising[rows[:, None], ahead] & (u[rows[:, None], ahead] > cfg.theta)
+        # a later stage may only fire if every stage it skips rose since kappa became active
+        skipped_rose = np.cumprod(self.rose[rows[:, None], ahead], axis=1).astype(bool)
+        fires[:, 1:] &= skipped_rose[:, :-1]
         ready = (self.count >= cfg.window) & (self.dwell >= cfg.min_dwell) & ~self.finished
         advanced = ready & fires.any(axis=1)
         # past the furthest stage that fired
@@ -380,6 +388,7 @@ class StageTracker:
         if np.any(moved):
             self.kappa[moved] = passed[moved] + 1
             self.dwell[moved] = 0
+            self.rose[moved] = False
         if np.any(last):  # the last stage's completion: kappa stays on it
             self.kappa[last] = self.num_stages - 1
             self.dwell[last] = 0
@@ -402,6 +411,7 @@ class StageTracker:
         self.count[mask] = 0
         self.dwell[mask] = 0
         self.finished[mask] = False
+        self.rose[mask] = False
 
     def window_sum(self) -> np.ndarray:
         """Current window sum of r_stage per env, ``u_bar_kappa(t) - u_bar_kappa(t - window)``."""
@@ -418,6 +428,7 @@ class StageTracker:
             "count": self.count.copy(),
             "dwell": self.dwell.copy(),
             "finished": self.finished.copy(),
+            "rose": self.rose.copy(),
         }
 
     def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
@@ -471,3 +482,10 @@ class StageTracker:
                 f"tracker state 'finished' has shape {finished.shape}, expected ({self.n_envs},)"
             )
         self.finished = finished.astype(bool).copy()
+        rose = np.asarray(state.get("rose", np.zeros((self.n_envs, self.num_stages), dtype=bool)))
+        if rose.shape != (self.n_envs, self.num_stages):
+            raise ScoreShapeError(
+                f"tracker state 'rose' has shape {rose.shape}, expected "
+                f"({self.n_envs}, {self.num_stages})"
+            )
+        self.rose = rose.astype(bool).copy()
