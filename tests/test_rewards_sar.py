@@ -223,6 +223,7 @@ def test_lookahead_passes_a_stage_the_scorer_missed():
     far = StageTracker(1, 3, SARConfig(alpha=1.0, window=2))
     assert not any(o["advanced"][0] for o in _run(far, rows[:2] + [[[0.6, 0.0, 0.9]]] * 3))
 
+
 def test_constant_low_and_settled_oscillating_scores_never_advance():
     tracker = StageTracker(2, 3)
     # env 0: constant 0.3 (window sums 0.3 * 0.336580 = 0.101 at most, and u < theta)
