@@ -103,9 +103,9 @@ def test_older_checkpoints_without_a_stem_stride_load_with_the_5x5_stem(tmp_path
     np.testing.assert_allclose(old.encode_images(frames()), ev.encode_images(frames()), atol=1e-6)
     with pytest.raises(ValueError, match="stem_stride"):
         CompactConfig(stem_stride=3)
-    assert CompactConfig(image_size=32, channels=(8, 8, 8, 8)).downsampling == 32  # 4 * 2^3
+    assert CompactConfig(image_size=32, channels=(8, 8, 8, 8), stem_stride=4).downsampling == 32
     with pytest.raises(ValueError, match="must divide image_size"):
-        CompactConfig(image_size=32, channels=(8, 8, 8, 8, 8))  # 4 * 2^4 = 64
+        CompactConfig(image_size=32, channels=(8, 8, 8, 8, 8), stem_stride=4)  # 4 * 2^4 = 64
 
 
 def test_text_transform_matches_hand_computation(no_minilm):
