@@ -17,6 +17,18 @@ from evovla_sb3.envs.expert import ScriptedExpert  # noqa: E402
 ALL_TASKS = list(TASKS)
 
 
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """Tiny models run faster on one torch thread, and are immune to a busy 2-core machine.
+
+    Request it per module with ``pytestmark = pytest.mark.usefixtures("one_torch_thread")``.
+    """
+    from evovla_sb3.rewards.threads import intra_op_threads
+
+    with intra_op_threads(1):
+        yield
+
+
 @pytest.fixture(params=ALL_TASKS)
 def task(request) -> str:
     return request.param

@@ -22,12 +22,7 @@ from evovla_sb3.training import bc
 SIZE = 16
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def fake_demo(index: int, steps: int, seed: int) -> Demo:

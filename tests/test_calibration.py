@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import functools
-import hashlib
 import json
 import shutil
 
 import numpy as np
 import pytest
 import torch
+from tiny_scorer import fake_embed
 from typer.testing import CliRunner
 
 from evovla_sb3.cli.app import app
@@ -29,28 +29,12 @@ from evovla_sb3.stages.dictionary import StageDictionary, Triplet
 from evovla_sb3.stages.pipeline import shipped_dictionary_path
 
 
-def fake_embed(texts):
-    """Deterministic stand-in for MiniLM (unit vectors seeded by the text): no 10 s load."""
-    out = []
-    for t in texts:
-        rng = np.random.default_rng(int(hashlib.sha256(t.encode()).hexdigest()[:8], 16))
-        v = rng.normal(size=384)
-        out.append(v / np.linalg.norm(v))
-    return np.asarray(out, dtype=np.float32)
-
-
 @pytest.fixture(autouse=True)
 def fake_minilm(monkeypatch):
     monkeypatch.setattr(compact, "encode_with_minilm", fake_embed)
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny models train faster on one thread (and far faster when the cores are shared)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 TOY = StageDictionary(

@@ -17,14 +17,7 @@ from evovla_sb3.algos.dual_ppo import NotDualPolicyError, RewardNormalizationErr
 from evovla_sb3.errors import InvalidConfigError
 from evovla_sb3.policies import EvoVLAPolicy
 
-
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    """These models are tiny: one thread is faster, and immune to a busy 2-core machine."""
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def venv_of(*envs):

@@ -13,7 +13,6 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 import pytest
-import torch
 from stable_baselines3.common.vec_env import DummyVecEnv
 from tiny_scorer import TinyScorer
 
@@ -60,14 +59,7 @@ def small_config(rho: float = 0.6) -> ShapingConfig:
     return cfg
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread():
-    # Measured here: with 2 OpenMP threads on a busy 2-core machine, each tiny Adam step of the
-    # world models spin-waits ~50 ms (4 shaped steps/s instead of ~100); one thread avoids it.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-import hashlib
-
 import numpy as np
 import pytest
 import torch
+from tiny_scorer import fake_embed
 
 from evovla_sb3.envs.expert import ScriptedExpert
 from evovla_sb3.errors import UnknownTaskError
@@ -22,16 +21,6 @@ from evovla_sb3.rewards.scorer import ImageInputError, ScorerCheckpointError
 from evovla_sb3.stages.dictionary import StageDictionary, Triplet
 from evovla_sb3.stages.offline import segment
 from evovla_sb3.stages.pipeline import load_shipped_dictionary
-
-
-def fake_embed(texts):
-    """Deterministic stand-in for MiniLM (unit vectors seeded by the text)."""
-    out = []
-    for t in texts:
-        rng = np.random.default_rng(int(hashlib.sha256(t.encode()).hexdigest()[:8], 16))
-        v = rng.normal(size=384)
-        out.append(v / np.linalg.norm(v))
-    return np.asarray(out, dtype=np.float32)
 
 
 @pytest.fixture

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -39,3 +40,13 @@ class TinyScorer(ImageTextScorer):
         grid = F.adaptive_avg_pool2d(grey, 4).reshape(n, v, 16)
         feats = torch.cat([colour, grid], dim=-1).reshape(n, -1) - 0.5
         return feats @ self.proj
+
+
+def fake_embed(texts):
+    """Deterministic stand-in for MiniLM (unit 384-d vectors seeded by the text): no 10 s load."""
+    out = []
+    for t in texts:
+        rng = np.random.default_rng(int(hashlib.sha256(t.encode()).hexdigest()[:8], 16))
+        v = rng.normal(size=384)
+        out.append(v / np.linalg.norm(v))
+    return np.asarray(out, dtype=np.float32)

@@ -205,7 +205,7 @@ class ImageTower(nn.Module):
         if images.device.type == "cpu" and (h, w) != (s, s):
             # the calibration's resampling (area_resize), ~2x faster than torch's on floats
             x = torch.from_numpy(area_resize(frames.numpy(), s)).permute(0, 3, 1, 2).float()
-        else:
+        else:  # on an accelerator: the same area average, kept on the device (not rounded)
             x = frames.permute(0, 3, 1, 2).float()
             if (h, w) != (s, s):
                 x = F.interpolate(x, size=(s, s), mode="area")

@@ -97,6 +97,19 @@ class StageCountMismatchError(EvoVLAError, ValueError):
     """Scores for a number of stages other than the one the tracker was built with."""
 
 
+def _int_in(name: str, value: Any, low: int, high: int | None, fix: str) -> int:
+    """Return ``value`` as an int, or raise InvalidConfigError unless it lies in [low, high]."""
+    if (
+        isinstance(value, bool)
+        or not isinstance(value, numbers.Integral)
+        or value < low
+        or (high is not None and value > high)
+    ):
+        rule = f">= {low}" if high is None else f"in [{low}, {high}]"
+        raise InvalidConfigError(f"{name} must be an int {rule}, got {value!r}; {fix}")
+    return int(value)
+
+
 def _positive_finite(name: str, value: Any, fix: str) -> float:
     """Return ``value`` as a float, or raise InvalidConfigError unless it is finite and > 0."""
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
@@ -170,10 +183,11 @@ class SARConfig:
         theta: the active stage's raw score must exceed this at the advance step, in [0, 1);
             the same "high score" threshold as the Hallucination Rate. Default 0.7.
         lookahead: how many stages past the active one the gate also checks, an int >= 0. When
-            the gate fires for stage ``kappa + j`` (``j <= lookahead``), the tracker moves past it
-            (stages are sequential: completing one implies the ones before it). Default 1, so a
-            stage whose completion the scorer missed does not stall the tracker for good; 0 is
-            the strict one-stage gate.
+            the gate fires for stage ``kappa + j`` (``j <= lookahead``) and every stage it skips
+            has risen (window sum above ``gate_threshold`` since ``kappa`` became active), the
+            tracker moves past it (stages are sequential: completing one implies the ones before
+            it). Default 1, so a stage whose score rose but peaked below ``theta`` does not stall
+            the tracker for good; 0 is the strict one-stage gate.
         smoothing: True applies the EMA; False is the no-smoothing ablation (``u_bar = u``).
             Default True.
         use_hard_negatives: True uses ``max(s-, s_h)`` as the rival similarity; False is the
@@ -204,35 +218,21 @@ class SARConfig:
                 f"SARConfig.alpha must lie in (0, 1], got {self.alpha!r}; the paper uses 0.05 "
                 f"(use smoothing=False, not alpha=0, to disable smoothing)"
             )
-        if (
-            isinstance(self.window, bool)
-            or not isinstance(self.window, numbers.Integral)
-            or self.window < 1
-        ):
-            raise InvalidConfigError(
-                f"SARConfig.window must be an int >= 1, got {self.window!r}; the paper uses 8"
-            )
-        self.window = int(self.window)
-        if (
-            isinstance(self.min_dwell, bool)
-            or not isinstance(self.min_dwell, numbers.Integral)
-            or not 1 <= self.min_dwell <= self.window
-        ):
-            raise InvalidConfigError(
-                f"SARConfig.min_dwell must be an int in [1, window={self.window}], got "
-                f"{self.min_dwell!r}; the default 1 allows one advance per step"
-            )
-        self.min_dwell = int(self.min_dwell)
-        if (
-            isinstance(self.lookahead, bool)
-            or not isinstance(self.lookahead, numbers.Integral)
-            or self.lookahead < 0
-        ):
-            raise InvalidConfigError(
-                f"SARConfig.lookahead must be an int >= 0, got {self.lookahead!r}; the default 1 "
-                "also checks the next stage, 0 only the active one"
-            )
-        self.lookahead = int(self.lookahead)
+        self.window = _int_in("SARConfig.window", self.window, 1, None, "the paper uses 8")
+        self.min_dwell = _int_in(
+            "SARConfig.min_dwell",
+            self.min_dwell,
+            1,
+            self.window,
+            "the default 1 allows one advance per step",
+        )
+        self.lookahead = _int_in(
+            "SARConfig.lookahead",
+            self.lookahead,
+            0,
+            None,
+            "the default 1 also checks the next stage, 0 only the active one",
+        )
         self.gate_threshold = _unit_threshold(
             "SARConfig.gate_threshold", self.gate_threshold, "the default is 0.15 (a window sum)"
         )
