@@ -32,9 +32,8 @@ import numpy as np  # noqa: E402
 from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
-from evovla_sb3.data.demos import Demo  # noqa: E402
+from evovla_sb3.data.collect import expert_demo  # noqa: E402
 from evovla_sb3.envs import make_env, task_class  # noqa: E402
-from evovla_sb3.envs.expert import ScriptedExpert  # noqa: E402
 from evovla_sb3.envs.perturbations import NEAR_MISS_POLICIES  # noqa: E402
 from evovla_sb3.rewards.calibration import (  # noqa: E402
     FrameSet,
@@ -70,11 +69,8 @@ def expert_frames(task: str, dictionary, episodes: int) -> tuple[FrameSet, Frame
     try:
         for e in range(episodes):
             seed = BENCH_SEED + e
-            obs, _ = env.reset(seed=seed)
-            expert, base = ScriptedExpert(env), env.unwrapped
-            keys = {k: [v] for k, v in obs.items()}
+            base = env.unwrapped
             views = {128: [], 64: []}
-            actions = []
 
             def render(views=views, base=base):
                 for size in views:
@@ -82,18 +78,8 @@ def expert_frames(task: str, dictionary, episodes: int) -> tuple[FrameSet, Frame
                         [base.render_camera(c, (size, size)) for c in ("third_person", "wrist")]
                     )
 
-            render()
-            while True:
-                action = expert.act()
-                obs, _, term, trunc, _ = env.step(action)
-                actions.append(action)
-                for k, v in obs.items():
-                    keys[k].append(v)
-                render()
-                if term or trunc:
-                    break
-            n = len(actions)
-            demo = Demo.from_rollout(seed, keys, actions, index=e)
+            demo, _ = expert_demo(env, seed, index=e, after_step=render)
+            n = len(demo.actions)
             ends = segment(demo, dictionary.events, names)
             if ends is None:
                 skipped += 1

@@ -7,7 +7,6 @@ import pytest
 import torch
 from tiny_scorer import fake_embed
 
-from evovla_sb3.envs.expert import ScriptedExpert
 from evovla_sb3.errors import UnknownTaskError
 from evovla_sb3.rewards import compact
 from evovla_sb3.rewards.compact import (
@@ -171,21 +170,9 @@ def test_unknown_task():
 
 def fresh_demo(env, seed):
     """One expert episode with both cameras, in the training view of a Demo."""
-    from evovla_sb3.data.demos import Demo
+    from evovla_sb3.data.collect import expert_demo
 
-    obs, _ = env.reset(seed=seed)
-    expert = ScriptedExpert(env)
-    keys = {k: [v] for k, v in obs.items()}
-    actions = []
-    while True:
-        action = expert.act()
-        obs, _, term, trunc, _ = env.step(action)
-        actions.append(action)
-        for k, v in obs.items():
-            keys[k].append(v)
-        if term or trunc:
-            break
-    return Demo.from_rollout(seed, keys, actions, index=0)
+    return expert_demo(env, seed, index=0)[0]
 
 
 def test_shipped_stack_evaluator_scores_own_segment(make, no_minilm):

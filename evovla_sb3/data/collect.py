@@ -29,6 +29,7 @@ from evovla_sb3.data.demos import (
     EVAL_ONLY,
     PACINGS,
     VIDEOS,
+    Demo,
     DemosError,
     Manifest,
     dataset_id,
@@ -41,6 +42,33 @@ EPISODES_DIR, STAGING_DIR, BUILD_DIR = ".episodes", ".staging", ".build"
 PACING_STREAM = 7919  # second seed word of the pacing generator, apart from the env's stream
 CAMERA_KEYS = {"third_person": "image", "wrist": "wrist_image"}
 BUILD_CHUNK = 5  # episodes held in memory at once while the Minari dataset is built
+
+
+def expert_demo(env, seed: int, index: int = -1, after_step=None) -> tuple[Demo, list[str]]:
+    """One scripted-expert episode of ``env`` as a training-view :class:`Demo` (what
+    segmentation and calibration read) and the expert's state name at each action.
+
+    ``after_step()``, if given, runs after the reset and after every step (e.g. to render extra
+    views of the same states).
+    """
+    obs, _ = env.reset(seed=seed)
+    expert = ScriptedExpert(env)
+    keys = {k: [v] for k, v in obs.items()}
+    actions, names = [], []
+    if after_step is not None:
+        after_step()
+    while True:  # make_env's TimeLimit ends every episode
+        action = expert.act()
+        names.append(expert.state_name)
+        obs, _, terminated, truncated, _ = env.step(action)
+        actions.append(action)
+        for k, v in obs.items():
+            keys[k].append(v)
+        if after_step is not None:
+            after_step()
+        if terminated or truncated:
+            break
+    return Demo.from_rollout(seed, keys, actions, index=index), names
 
 
 def _rollout(env, expert: ScriptedExpert, seed: int, pacing: str) -> dict[str, np.ndarray]:

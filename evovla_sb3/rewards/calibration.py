@@ -47,9 +47,9 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
+from evovla_sb3.data.collect import expert_demo
 from evovla_sb3.data.demos import Demo
 from evovla_sb3.envs import make_env, task_class
-from evovla_sb3.envs.expert import ScriptedExpert
 from evovla_sb3.envs.perturbations import NEAR_MISS_POLICIES
 from evovla_sb3.rewards.compact import (
     CompactConfig,
@@ -184,22 +184,9 @@ def state_stage_map(task: str, dictionary, seed: int) -> dict[str, int]:
     """
     env = make_env(task, obs_mode="state")
     try:
-        obs, _ = env.reset(seed=seed)
-        expert = ScriptedExpert(env)
-        keys = {k: [v] for k, v in obs.items()}
-        actions, names = [], []
-        for _ in range(env.unwrapped.max_episode_steps):
-            action = expert.act()
-            names.append(expert.state_name)
-            obs, _, term, trunc, _ = env.step(action)
-            actions.append(action)
-            for k, v in obs.items():
-                keys[k].append(v)
-            if term or trunc:
-                break
+        demo, names = expert_demo(env, seed)
     finally:
         env.close()
-    demo = Demo.from_rollout(seed, keys, actions)
     ends = (
         segment(demo, dictionary.events, task_class(task).object_names)
         if dictionary.events
@@ -208,7 +195,7 @@ def state_stage_map(task: str, dictionary, seed: int) -> dict[str, int]:
     if ends is None:
         return {}
     seg = np.minimum(
-        np.searchsorted(np.asarray(ends), np.arange(len(actions)), side="left"), len(ends) - 1
+        np.searchsorted(np.asarray(ends), np.arange(len(names)), side="left"), len(ends) - 1
     )
     out = {}
     for name in dict.fromkeys(names):
