@@ -14,8 +14,10 @@ Figures printed per task:
   order, within +-8 steps (a GT stage g completed at step t_g is reproduced when the discovered
   stage mapped to g is passed at t with |t - t_g| <= 8); and the strict per-step agreement
   (mapped active stage == ground-truth active stage);
-* false advances per episode (advances past a stage whose mapped GT stage is not complete, or
-  that maps to none) under idle, random, hover-above-target and wrong-object policies;
+* false advances per episode (advances past a stage whose mapped GT stage is not complete) under
+  idle, random, hover-above-target and wrong-object policies, and apart from them the advances
+  past a discovered stage that the IoU map matches to no GT stage (they cannot be checked: a
+  merged stage, docs/data.md, can overlap two GT stages by less than the 0.5 IoU each);
 * HR (theta = 0.7) and the count of steps above theta, per policy.
 
     python bench/shaping_figures.py --task stack --episodes 20 --json out.json
@@ -141,13 +143,28 @@ def transition_figures(runs, trace, stage_map, n_gt) -> dict:
     }
 
 
-def false_advances(run, tr, stage_map) -> int:
+def false_advances(run, tr, stage_map, unmapped: bool = False) -> int:
+    """Advances past a mapped stage whose GT stage is not complete (``unmapped``: past a
+    discovered stage the IoU map matched to no GT stage instead)."""
     count = 0
     for t in np.flatnonzero(tr["advanced"]):
         g = stage_map.get(int(tr["kappa"][t]))
-        if g is None or not run.complete[t][g]:
+        if (g is None) if unmapped else (g is not None and not run.complete[t][g]):
             count += 1
     return count
+
+
+def advance_figures(runs, trace, stage_map) -> dict:
+    """False and unmapped advances per episode over ``runs``."""
+    pairs = list(zip(runs, trace, strict=True))
+    return {
+        "false_advances_per_episode": float(
+            np.mean([false_advances(r, tr, stage_map) for r, tr in pairs])
+        ),
+        "unmapped_advances_per_episode": float(
+            np.mean([false_advances(r, tr, stage_map, unmapped=True) for r, tr in pairs])
+        ),
+    }
 
 
 def hallucination(runs, trace, stage_map, theta=0.7) -> dict:
@@ -205,11 +222,8 @@ def main() -> None:
     for name, cfg in configs.items():
         trace = [replay(r.sims, cfg) for r in experts]
         fig = transition_figures(experts, trace, stage_map, n_gt)
-        fig["expert_false_advances_per_episode"] = float(
-            np.mean(
-                [false_advances(r, tr, stage_map) for r, tr in zip(experts, trace, strict=True)]
-            )
-        )
+        advances = advance_figures(experts, trace, stage_map)
+        fig.update({f"expert_{k}": v for k, v in advances.items()})
         fig["expert_hr"] = hallucination(experts, trace, stage_map)
         report["configs"][name] = fig
     others = {}
@@ -222,11 +236,7 @@ def main() -> None:
         trace = [replay(r.sims, cfg) for r in runs]
         others[policy] = {
             "advances_per_episode": float(np.mean([tr["advanced"].sum() for tr in trace])),
-            "false_advances_per_episode": float(
-                np.mean(
-                    [false_advances(r, tr, stage_map) for r, tr in zip(runs, trace, strict=True)]
-                )
-            ),
+            **advance_figures(runs, trace, stage_map),
             "hr": hallucination(runs, trace, stage_map),
             "episodes": len(runs),
         }
