@@ -177,7 +177,7 @@ def gate_on_rollouts(rounds: int, image_size: int, eval_episodes: int = 3) -> di
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--expert", type=int, default=10, help="expert episodes for figure 1")
+    parser.add_argument("--expert", type=int, default=40, help="expert episodes for figure 1")
     parser.add_argument("--free", type=int, default=300, help="free-space steps for figure 2")
     parser.add_argument("--rounds", type=int, default=4, help="training rounds for figure 3")
     parser.add_argument("--eval-episodes", type=int, default=3, help="fresh episodes per policy")

@@ -24,11 +24,8 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import argparse  # noqa: E402
 import json  # noqa: E402
-import os  # noqa: E402
 import statistics  # noqa: E402
 import time  # noqa: E402
-
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 import torch as th  # noqa: E402
 from stable_baselines3 import PPO  # noqa: E402

@@ -15,12 +15,14 @@ Figures printed per task:
   stage mapped to g is passed at t with |t - t_g| <= 8); and the strict per-step agreement
   (mapped active stage == ground-truth active stage);
 * false advances per episode (advances past a stage whose mapped GT stage is not complete) under
-  idle, random, hover-above-target and wrong-object policies, and apart from them the advances
-  past a discovered stage that the IoU map matches to no GT stage (they cannot be checked: a
-  merged stage, docs/data.md, can overlap two GT stages by less than the 0.5 IoU each);
+  idle, random, hover-above-target and wrong-object policies. A merged stage (docs/data.md) that
+  overlaps each GT stage it spans by less than the 0.5 IoU is mapped by its end (the last GT
+  stage it covers; ``stage_recall``'s ``end_mapped``); advances past a stage mapped neither way
+  cannot be checked and are counted apart ("unmapped");
 * HR (theta = 0.7) and the count of steps above theta, per policy.
 
     python bench/shaping_figures.py --task stack --episodes 20 --json out.json
+    python bench/shaping_figures.py --task stack --checkpoint my_stack.pt   # another evaluator
 """
 
 from __future__ import annotations
@@ -119,7 +121,9 @@ def gt_ends(stage_gt: np.ndarray, n_gt: int) -> list[int | None]:
 
 def transition_figures(runs, trace, stage_map, n_gt) -> dict:
     hit = total = agree = steps = 0
-    inverse = {g: d for d, g in stage_map.items()}
+    inverse: dict[int, int] = {}
+    for d, g in stage_map.items():  # IoU matches come first and win over end matches
+        inverse.setdefault(g, d)
     for run, tr in zip(runs, trace, strict=True):
         ends = gt_ends(run.stage_gt, n_gt)
         passed = {
@@ -184,12 +188,17 @@ def main() -> None:
     parser.add_argument("--other-episodes", type=int, default=5)
     parser.add_argument("--image-size", type=int, default=64)
     parser.add_argument("--policies", default="idle,random,hover,wrong_object")
+    parser.add_argument("--checkpoint", default=None, help="score with this evaluator file")
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
 
-    from evovla_sb3.rewards.compact import load_default_evaluator
+    from evovla_sb3.rewards.compact import CompactEvaluator, load_default_evaluator
 
-    scorer = load_default_evaluator(args.task)
+    scorer = (
+        CompactEvaluator.load(args.checkpoint)
+        if args.checkpoint
+        else load_default_evaluator(args.task)
+    )
     dictionary = load_shipped_dictionary(args.task)
     n_gt = len(make_env(args.task).unwrapped.tracker.stages)
     t0 = time.time()
@@ -216,6 +225,7 @@ def main() -> None:
         "task": args.task,
         "episodes": args.episodes,
         "recall": recall.recall,
+        "end_mapped_stages": recall.end_mapped,
         "median_gt_stage_steps": median_stage,
         "configs": {},
     }

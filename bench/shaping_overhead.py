@@ -136,10 +136,11 @@ def main() -> None:
     parser.add_argument("--block", type=int, default=10, help="steps per alternating block")
     parser.add_argument("--image-size", type=int, default=128)
     parser.add_argument("--envs", default="1,4,8")
+    parser.add_argument("--checkpoint", default=None, help="score with this evaluator file")
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
 
-    from evovla_sb3.rewards.compact import load_default_evaluator
+    from evovla_sb3.rewards.compact import CompactEvaluator, load_default_evaluator
 
     dictionary = load_shipped_dictionary(args.task)
     counts = [int(n) for n in args.envs.split(",")]
@@ -147,7 +148,17 @@ def main() -> None:
     actions = rng.uniform(-1, 1, size=(args.warmup + args.steps, max(counts), 7))
     results = {}
     for n in counts:
-        row = measure_all(n, args, actions, dictionary, lambda: load_default_evaluator(args.task))
+        row = measure_all(
+            n,
+            args,
+            actions,
+            dictionary,
+            lambda: (
+                CompactEvaluator.load(args.checkpoint)
+                if args.checkpoint
+                else load_default_evaluator(args.task)
+            ),
+        )
         row["vec_over_bare"] = row["vec"]["step_ms"] / row["bare"]["step_ms"]
         row["per_env_over_bare"] = row["per-env"]["step_ms"] / row["bare"]["step_ms"]
         row["shaping_per_env_over_batched"] = (

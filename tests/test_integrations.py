@@ -46,7 +46,9 @@ from evovla_sb3.wrappers import (
     shape_env,
 )
 
-SMALL_POE = {"width": 32, "batch_size": 16, "replay_size": 256}
+# one env and 100-200 steps: the world models train every step (not every 4th, the default)
+# so these short runs hold enough updates for the loss to fall
+SMALL_POE = {"width": 32, "batch_size": 16, "replay_size": 256, "update_every": 1}
 SMALL_MEM = {"dim": 16, "length": 8, "top_k": 2, "gru_hidden": 16}
 POLICY_KEYS = {"stage", "instruction", "memory", "memory_mask"}
 LIFT_HORIZON = 40

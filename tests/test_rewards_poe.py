@@ -158,6 +158,7 @@ def test_model_shapes_and_config_widths():
         {"replay_size": 0},
         {"batch_size": 2.5},
         {"updates_per_step": -1},
+        {"update_every": 0},
         {"loss_ema": 0},
         {"loss_ema": 1.5},
         {"delta_scale": float("inf")},
@@ -178,22 +179,26 @@ def test_step_rejects_bad_shapes():
 
 
 def test_forward_loss_falls_online_and_r_base():
-    pc = PoseCuriosity(POEConfig(), seed=0)
+    pc = PoseCuriosity(POEConfig(), seed=0)  # trains on every 4th step
     stream = Stream(0)
-    outs = [pc.step(*stream()) for _ in range(300)]
+    steps = 1200
+    outs = [pc.step(*stream()) for _ in range(steps)]
+    trained = np.array([not np.isnan(o["loss_forward"]) for o in outs])
+    np.testing.assert_array_equal(np.flatnonzero(trained), np.arange(0, steps, 4))
+    assert pc.num_updates == steps // 4
+    losses = np.array([o["loss_forward"] for o in outs])[trained]
     bar = np.array([o["loss_forward_bar"] for o in outs])
-    first, last = outs[0]["loss_forward"], np.mean([o["loss_forward"] for o in outs[-20:]])
-    factor = first / last
-    print(f"forward loss {first:.3g} -> {last:.3g}: dropped {factor:.0f}x; L_F_bar {bar[-1]:.3g}")
+    factor = losses[0] / np.mean(losses[-20:])
+    print(f"forward loss {losses[0]:.3g} -> {np.mean(losses[-20:]):.3g}: dropped {factor:.0f}x")
     assert factor >= 5.0 and bar[0] / bar[-1] >= 5.0
-    # the optimizer was stepped: weights moved
-    assert pc.num_updates == 300
     r_base = np.stack([o["r_base"] for o in outs])
-    assert r_base.shape == (300, 8) and np.all(r_base >= 0.0)
+    assert r_base.shape == (steps, 8) and np.all(r_base >= 0.0)
     assert np.all(r_base == r_base[:, :1])  # one value broadcast per env
+    # L_F_bar moves on update steps only; r_base is its drop there and 0 elsewhere
+    np.testing.assert_array_equal(bar[1:][~trained[1:]], bar[:-1][~trained[1:]])
     np.testing.assert_allclose(r_base[1:, 0], np.maximum(bar[:-1] - bar[1:], 0.0), atol=1e-15)
-    assert r_base[0, 0] == 0.0
-    assert np.mean(r_base[1:60, 0] > 0) > 0.9  # positive while the loss is falling
+    assert r_base[0, 0] == 0.0 and np.all(r_base[~trained] == 0.0)
+    assert np.mean(r_base[trained][1:15, 0] > 0) > 0.9  # positive while the loss is falling
     # novelty: an unseen pose and action region scores above a repeated, learned transition
     z, a, zn = stream(n=1)
     for _ in range(30):

@@ -9,7 +9,7 @@ from tiny_scorer import TinyScorer
 
 from evovla_sb3.envs import make_env
 from evovla_sb3.errors import InvalidConfigError
-from evovla_sb3.rewards.memory import MemoryConfig
+from evovla_sb3.rewards.memory import LongHorizonMemory, MemoryConfig
 from evovla_sb3.rewards.poe import POEConfig
 from evovla_sb3.rewards.pose import relative_pose
 from evovla_sb3.rewards.scorer import ImageInputError, ImageTextScorer
@@ -142,17 +142,17 @@ def test_reward_models_run_on_their_own_thread_count_and_restore_the_callers():
     assert ShapingConfig.from_dict(unset.to_dict()).torch_threads is None
 
 
-def test_learn_then_step_equals_step_with_the_signal():
-    """EvoVLAShaping learns early (overlapping POE) and steps later: same numbers."""
+def test_progress_term_trains_each_step_on_the_same_frames_window_sum():
+    """The readout of a step learns that step's SAR window sum (memory module doc)."""
     cfg = MemoryConfig(dim=8, length=4, top_k=2, gru_hidden=8, input_dim=5, bptt_steps=2)
-    joined, split = ProgressTerm(2, cfg, seed=3), ProgressTerm(2, cfg, seed=3)
+    term, memory = ProgressTerm(2, cfg, seed=3), LongHorizonMemory(2, cfg, seed=3)
     rng = np.random.default_rng(1)
     for _ in range(7):
         x, r, g = rng.normal(size=(2, 5)), rng.uniform(size=2), rng.normal(size=2)
-        a = joined.step(x, r, g)
-        split.learn(g)
-        b = split.step(x, r)
-        np.testing.assert_array_equal(a["progress_gate"], b["progress_gate"])
+        a = term.step(x, r, g)
+        b = memory.step(torch.as_tensor(x, dtype=torch.float32), torch.as_tensor(r))
+        assert term.last_loss == memory.learn(torch.as_tensor(g, dtype=torch.float32))
+        np.testing.assert_array_equal(a["progress_gate"], b["progress_gate"].numpy())
 
 
 def test_observation_and_simulator_pose_providers_agree():

@@ -19,6 +19,7 @@ from evovla_sb3.stages.pipeline import discover_folder, load_shipped_dictionary,
 from evovla_sb3.stages.qc import check_dictionary, clauses
 from evovla_sb3.stages.recall import (
     match_segments,
+    nearest_end,
     segments_from_ends,
     stage_recall,
     temporal_iou,
@@ -61,6 +62,19 @@ def test_stage_recall_pools_over_demos_and_skips_uncompleted_stages():
     assert result.recall == pytest.approx(3 / 5) and result.precision == 1.0
     assert result.stage_map == {0: 0, 1: 1, 2: 2}
     assert result.unmatched_gt == {"a": 1, "b": 1}
+
+
+def test_a_merged_stage_is_mapped_by_its_end_to_the_last_gt_stage_it_covers():
+    # discovered stage 1 (steps 5-10) spans GT stages 1-3 (two steps each): IoU 1/3 with each
+    gt = [[4, 6, 8, 10, 19], [4, 6, 8, 11, 19]]
+    disc = [[4, 10, 19], [4, 10, 19]]
+    result = stage_recall(gt, disc, list("abcde"), num_discovered_stages=3)
+    assert result.matched == 4 and result.end_mapped == [1]
+    assert result.stage_map == {0: 0, 1: 3, 2: 4}
+    # an end farther than the tolerance from every GT end stays unmapped
+    far = stage_recall([[4, 30]], [[4, 15, 30]], ["a", "b"], num_discovered_stages=3)
+    assert 1 not in far.stage_map and far.end_mapped == []
+    assert nearest_end([4, None, 14], 12) == 2 and nearest_end([4, 22], 13) is None
 
 
 def test_alignment_merges_extra_and_bridges_missing_events():

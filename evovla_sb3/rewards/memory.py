@@ -46,22 +46,25 @@ first step, then ``min(t, K)`` selected items at step ``t``: a policy consuming 
 accept an all-False mask on the first step.
 
 Training target (:meth:`LongHorizonMemory.learn`): the readout logit of the last :meth:`step`
-predicts whether the stage score keeps rising at the next step, ``y = 1[G(t+1) > epsilon]``,
-with ``G`` the SAR gating window's sum of r_stage (``u_bar(t) - u_bar(t - 8)`` of the active
-stage, :class:`~evovla_sb3.rewards.sar.StageTracker`) and ``epsilon = progress_epsilon`` (0.05,
-a third of the gate threshold). Oscillating scores cancel inside the window sum and stalled ones
-leave it near 0, while a completion raises it for about a window; the bare sign of the next
-r_stage (tried first) was met about as often by score jitter under random actions as by the
-expert on real rollouts. The signal is whatever :meth:`learn` is given; tests feed constructed
-ones. with binary
+predicts whether the stage score is rising over the SAR gating window that ends at that step,
+``y = 1[G(t) > epsilon]``, with ``G`` the window's sum of r_stage (``u_bar(t) - u_bar(t - 8)``
+of the active stage, :class:`~evovla_sb3.rewards.sar.StageTracker`) and ``epsilon =
+progress_epsilon`` (0.05, a third of the gate threshold). Oscillating scores cancel inside the
+window sum and stalled ones leave it near 0, while a completion raises it for about a window; the
+bare sign of r_stage (tried first) was met about as often by score jitter under random actions
+as by the expert on real rollouts. ``G(t)`` is known when the step runs (the tracker scores the
+frame first), so the loss is taken right after the step and a closed window's gradient step
+overlaps the env step that follows. (An earlier reading predicted ``G(t + 1)``: its loss came one
+env step later, just before the next memory step, which then waited for the gradient step.)
+The signal is whatever :meth:`learn` is given; tests feed constructed ones. The loss is binary
 cross-entropy; Adam (own optimizer, ``lr``) over all memory parameters (projection, ``Wq``,
 ``Wk``, ``Wv``, ``w_g``, GRU, readout), stepped once per window of ``bptt_steps`` steps with the
 window's mean loss back-propagated through its GRU states (truncated BPTT); the stored items
-enter each step as constants. Steady progress (next r_stage > 0) pushes
-``p`` towards 1; oscillation (r_stage alternating sign) towards 0.5 and repeated failure (r_stage
-<= 0) towards 0, so ``r_prog`` is suppressed exactly where progress signals are spurious.
-Call order per env step: ``step`` -> env step -> ``learn(r_stage_next)`` -> ``reset(done)``;
-envs reset between ``step`` and ``learn`` are left out of the loss.
+enter each step as constants. Steady progress (r_stage > 0) pushes ``p`` towards 1; oscillation
+(r_stage alternating sign) towards 0.5 and repeated failure (r_stage <= 0) towards 0, so
+``r_prog`` is suppressed exactly where progress signals are spurious.
+Call order per env step: env step -> ``step(x_t)`` -> ``learn(G(t))`` -> ``reset(done)``; envs
+reset between ``step`` and ``learn`` are left out of the loss.
 
 Overlap: the Adam step that closes a BPTT window runs in a worker thread while the caller steps
 the envs; the next :meth:`LongHorizonMemory.step` (and ``reset``, ``state_dict``) waits for it
@@ -392,11 +395,11 @@ class LongHorizonMemory(nn.Module):
             "slot": slot,
         }
 
-    def learn(self, r_stage_next) -> float:
-        """BCE of the last step's readout logit against ``1[signal > epsilon]``; its value.
+    def learn(self, progress) -> float:
+        """BCE of the last step's readout logit against ``1[progress > epsilon]``; its value.
 
-        ``r_stage_next``: the progress signal of the step after the last :meth:`step` (the SAR
-        window sum; see the module doc), ``(n_envs,)``.
+        ``progress``: the progress signal of the last :meth:`step`'s frame (the SAR window sum
+        ending there; see the module doc), ``(n_envs,)``.
 
         The loss joins the current truncated-BPTT window; once the window holds ``bptt_steps``
         steps, their mean is back-propagated (through the GRU states of the window), one Adam
@@ -404,7 +407,7 @@ class LongHorizonMemory(nn.Module):
         left out; NaN (and nothing stored) when there is no pending step or every env was reset.
         Consumes the pending step.
         """
-        y = self._tensor("r_stage_next", r_stage_next, (self.n_envs,))
+        y = self._tensor("progress", progress, (self.n_envs,))
         if self._pending is None or not bool(self._pending_ok.any()):
             self._pending = self._pending_ok = None
             return math.nan

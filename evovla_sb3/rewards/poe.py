@@ -10,8 +10,9 @@
   0.1-sized absolute poses.
 * :class:`InverseModel` ``g(z_t, z_{t+1}) -> a_hat_t``; it receives the same 12 numbers but
   re-expresses them internally as ``[z_t, (z_{t+1} - z_t) / delta_scale]`` for the same reason.
-* :class:`PoseCuriosity` owns both, one Adam over both (stepped every :meth:`PoseCuriosity.step`)
-  and a replay of recent transitions; it returns ``r_cur`` and ``r_base`` per env.
+* :class:`PoseCuriosity` owns both, one Adam over both (stepped every ``update_every``-th
+  :meth:`PoseCuriosity.step`) and a replay of recent transitions; it returns ``r_cur`` and
+  ``r_base`` per env.
 
 Rewards (per env ``i``), with the prediction made *before* the update on this step:
 
@@ -31,6 +32,13 @@ Rewards (per env ``i``), with the prediction made *before* the update on this st
   each gradient step, averaged over ``updates_per_step``). ``L_F_bar`` is its EMA with weight
   ``loss_ema`` (initialized to the first loss), ``r_base = ReLU(L_F_bar(t-1) - L_F_bar(t))``, the
   same scalar for every env (0 on the first step and whenever no update runs).
+
+Update schedule: the models train on every ``update_every``-th call of :meth:`PoseCuriosity.step`
+(the first call included), ``updates_per_step`` gradient steps each time. The paper updates its
+world models once per PPO epoch; a wrapper sees no epochs, so it trains on a fixed cadence of
+env steps instead. Every 4th step (the default) with 128-transition batches draws each
+transition ~4 times at 8 envs; each update costs ~5 ms of a 2-core CPU (its batch loss and
+backward pass), which every step would add to every env step.
 
 Overlap: each update's batch loss is computed in :meth:`PoseCuriosity.step` (so ``L_F`` and
 ``r_base`` are exact), and its backward pass and Adam step run in a worker thread, started by
@@ -161,7 +169,9 @@ class POEConfig:
         replay_size: ring-buffer capacity in transitions (recent ones overwrite the oldest).
         batch_size: transitions per gradient step, drawn uniformly with replacement (the paper
             gives none; 128 keeps the one update per VecEnv step a small part of a step).
-        updates_per_step: gradient steps per :meth:`PoseCuriosity.step` call (0 freezes the models).
+        updates_per_step: gradient steps each time the models train (0 freezes them).
+        update_every: the models train on every ``update_every``-th :meth:`PoseCuriosity.step`
+            call, int >= 1 (1: every call; module doc: why 4).
         loss_ema: EMA weight of the smoothed forward loss ``L_F_bar`` in (0, 1].
         delta_scale: unit (m and rad per step) of the models' predicted pose change, > 0.
         normalize_reward: divide ``r_cur`` by the running RMS of the raw errors (module doc).
@@ -179,6 +189,7 @@ class POEConfig:
     replay_size: int = 4096
     batch_size: int = 128
     updates_per_step: int = 1
+    update_every: int = 4
     loss_ema: float = 0.05
     delta_scale: float = 0.05
     normalize_reward: bool = True
@@ -198,10 +209,10 @@ class POEConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | float) or not (0 <= v < math.inf):
                 raise bad(name, "a finite number >= 0")
-        for name, low in (("width", 1), ("replay_size", 1), ("batch_size", 1), ("action_dim", 1)):
+        for name in ("width", "replay_size", "batch_size", "action_dim", "update_every"):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < low:
-                raise bad(name, f"an int >= {low}")
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise bad(name, "an int >= 1")
         v = self.updates_per_step
         if isinstance(v, bool) or not isinstance(v, int) or v < 0:
             raise bad("updates_per_step", "an int >= 0 (0 freezes the world models)")
@@ -261,6 +272,7 @@ class PoseCuriosity:
         self._sq_mean, self._sq_count = 0.0, 0
         self.loss_forward_bar: float | None = None
         self.num_updates = 0
+        self.num_steps = 0  # step calls so far (the update schedule)
         # the backward pass and Adam step of the last update run here, overlapping the env step
         self._worker = worker("poe-update", threads)
         self._pending: Future | None = None
@@ -378,7 +390,9 @@ class PoseCuriosity:
         self._add(z, a, zn)
         r_base = 0.0
         loss_f = loss_i = math.nan
-        if cfg.updates_per_step > 0:
+        train = cfg.updates_per_step > 0 and self.num_steps % cfg.update_every == 0
+        self.num_steps += 1
+        if train:
             loss_f, loss_i = self._update()
             prev = self.loss_forward_bar
             if prev is None:
@@ -427,6 +441,7 @@ class PoseCuriosity:
             "reward_rms": {"sq_mean": self._sq_mean, "count": self._sq_count},
             "loss_forward_bar": self.loss_forward_bar,
             "num_updates": self.num_updates,
+            "num_steps": self.num_steps,
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -452,3 +467,4 @@ class PoseCuriosity:
         bar = state["loss_forward_bar"]
         self.loss_forward_bar = None if bar is None else float(bar)
         self.num_updates = int(state["num_updates"])
+        self.num_steps = int(state.get("num_steps", 0))

@@ -10,17 +10,17 @@ Paper eq. 1 (DESIGN section 5)::
 the one order both the VecEnv wrapper and the gymnasium wrapper stack follow:
 
 1. SAR scores the frames the step produced (one scorer call for the batch) -> ``r_stage``,
-   the new ``kappa`` and the image embeddings; LHM trains on this step's SAR window sum (the
-   target of its last prediction);
+   the new ``kappa``, the window sums and the image embeddings;
 2. POE scores the transition ``z_t -> z_{t+1}`` of each env's *previously* active stage's
    target -> ``r_cur``, ``r_base``; then records ``z`` for the (possibly new) active target;
-3. LHM steps on the embeddings with ``r_base`` -> ``r_prog`` and the context tokens;
+3. LHM steps on the embeddings with ``r_base`` -> ``r_prog`` and the context tokens, then
+   trains on step 1's window sums;
 4. :func:`combine`.
 
-The gradient steps run in worker threads where they overlap other work: the memory's (every
-``bptt_steps`` steps) during step 2, the world models' during the caller's next env step. The
-reward models run their ops on one torch thread (``ShapingConfig.torch_threads``,
-:mod:`~evovla_sb3.rewards.threads`).
+The gradient steps (the memory's every ``bptt_steps`` steps, the world models' every
+``update_every`` steps) run in worker threads during the caller's next env step; the next step
+waits for them first, so the numbers equal a serial run. The reward models run their ops on one
+torch thread each (``ShapingConfig.torch_threads``, :mod:`~evovla_sb3.rewards.threads`).
 
 Ablations (paper Table 3): ``no_hard_negatives`` (SAR rival is ``s-`` only; train the evaluator
 with ``evovla calibrate --no-hard-negatives`` for the full ablation), ``no_smoothing`` (no EMA),
@@ -292,9 +292,6 @@ class EvoVLAShaping:
         n = self.n_envs
         target_before = [self.stage.target(i) for i in range(n)]
         sar = self.stage.step(images)
-        if self.progress is not None:
-            # its gradient step (every bptt_steps) runs in the background while POE steps
-            self.progress.learn(sar["window_sum"])
         out = {
             "reward_extrinsic": np.asarray(rewards, np.float64).reshape(n),
             "reward_stage": sar["r_stage"],
@@ -325,12 +322,12 @@ class EvoVLAShaping:
         r_prog = np.zeros(n)
         out["progress_gate"] = np.full(n, np.nan)
         if self.progress is not None:
-            mem = self.progress.step(sar["embedding"], r_base)
+            mem = self.progress.step(sar["embedding"], r_base, sar["window_sum"])
             r_prog = mem["r_prog"]
             out["progress_gate"] = mem["progress_gate"]
             out["memory"], out["memory_mask"] = mem["context"], mem["mask"]
         if self.curiosity is not None:
-            self.curiosity.launch()  # its gradient step overlaps the env step, not the memory's
+            self.curiosity.launch()  # its gradient step overlaps the env step
         shaped, intrinsic = combine(
             out["reward_extrinsic"], sar["r_stage"], r_cur, r_prog, self.config.rho
         )

@@ -16,8 +16,8 @@ in :mod:`~evovla_sb3.rewards.sar`, :mod:`~evovla_sb3.rewards.poe` and
   step, so a stage advance switches the target object cleanly between two transitions.
 * :class:`ProgressTerm` (LHM): latent + ``r_base`` ->
   :class:`~evovla_sb3.rewards.memory.LongHorizonMemory` -> ``r_prog = p * r_base`` and the
-  context tokens; it also trains the memory on the documented target (the next SAR window sum
-  above ``progress_epsilon``).
+  context tokens; it also trains the memory on the documented target (the SAR window sum of the
+  same frame above ``progress_epsilon``).
 """
 
 from __future__ import annotations
@@ -213,24 +213,18 @@ class ProgressTerm:
         self.n_envs = int(n_envs)
         self.last_loss = float("nan")
 
-    def learn(self, progress) -> float:
-        """Train on this step's progress signal ``(n,)`` (the SAR window sum: the target of the
-        previous prediction); a closed BPTT window's gradient step starts in the background."""
-        with intra_op_threads(self.threads):
-            self.last_loss = self.memory.learn(np.asarray(progress, np.float32))
-        return self.last_loss
-
     def step(self, latent, r_base, progress=None) -> dict[str, np.ndarray]:
-        """:meth:`learn` on ``progress`` (unless None: already learned), then one memory step on
-        the new ``latent`` ``(n, D)`` with ``r_base`` ``(n,)``.
+        """One memory step on ``latent`` ``(n, D)`` with ``r_base`` ``(n,)``, then training on
+        ``progress`` ``(n,)``, the SAR window sum of the same frames (None: no training); a
+        closed BPTT window's gradient step then runs in the background, over the env step.
 
         Returns ``r_prog``, ``progress_gate``, ``gate`` ``(n,)``, ``context`` ``(n, K, d)``
         float32 and ``mask`` ``(n, K)`` bool, as numpy arrays.
         """
-        if progress is not None:
-            self.learn(progress)
         with intra_op_threads(self.threads):
             res = self.memory.step(np.asarray(latent, np.float32), np.asarray(r_base, np.float32))
+            if progress is not None:
+                self.last_loss = self.memory.learn(np.asarray(progress, np.float32))
         return {
             "r_prog": res["r_prog"].cpu().numpy().astype(np.float64),
             "progress_gate": res["progress_gate"].cpu().numpy().astype(np.float64),

@@ -7,6 +7,12 @@ discovered segments, both fractions in [0, 1]. The same matching gives the map f
 to ground-truth stages (the ground-truth stage each discovered one is matched to most often),
 which evaluation reuses wherever a discovered stage must be compared with a ground-truth one.
 
+A discovered stage that no ground-truth segment matches (a merged stage spanning several short
+ground-truth stages overlaps each by less than the threshold) is mapped by its *end* instead: to
+the ground-truth stage whose last step is nearest its own (within ``END_TOLERANCE`` steps), by
+vote over demonstrations. Completing it means completing the last ground-truth stage it covers,
+so this is the stage a completion check must read. ``end_mapped`` lists those stages.
+
 This module is evaluation code: it is the one place besides evaluation that reads ground truth.
 """
 
@@ -19,6 +25,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 IOU_THRESHOLD = 0.5
+END_TOLERANCE = 8  # steps between a discovered and a ground-truth stage end for an end match
 
 Segment = tuple[int, int]  # inclusive (first step, last step)
 
@@ -66,6 +73,7 @@ class RecallResult:
     num_gt_stages: int
     num_discovered_stages: int
     stage_map: dict[int, int] = field(default_factory=dict)
+    end_mapped: list[int] = field(default_factory=list)
     unmatched_gt: dict[str, int] = field(default_factory=dict)
     demos: int = 0
 
@@ -80,8 +88,20 @@ class RecallResult:
             "num_discovered_stages": self.num_discovered_stages,
             "demos": self.demos,
             "stage_map": {str(k): v for k, v in sorted(self.stage_map.items())},
+            "end_mapped": list(self.end_mapped),
             "unmatched_gt": self.unmatched_gt,
         }
+
+
+def nearest_end(gt_ends: list[int | None], end: int, tolerance: int = END_TOLERANCE) -> int | None:
+    """Index of the ground-truth stage whose last step is nearest ``end`` (the earlier one on a
+    tie), or None when none lies within ``tolerance`` steps."""
+    best = None
+    for g, e in enumerate(gt_ends):
+        if e is not None and abs(e - end) <= tolerance:
+            if best is None or abs(e - end) < abs(gt_ends[best] - end):
+                best = g
+    return best
 
 
 def stage_recall(
@@ -105,6 +125,7 @@ def stage_recall(
     """
     matched = n_gt = n_disc = 0
     votes: dict[int, Counter] = {}
+    end_votes: dict[int, Counter] = {}
     unmatched: Counter = Counter()
     for gt, disc in zip(gt_ends, discovered_ends, strict=True):
         done = [(k, e) for k, e in enumerate(gt) if e is not None]
@@ -117,6 +138,10 @@ def stage_recall(
         hit = {g for g, _, _ in pairs}
         for g, d, _ in pairs:
             votes.setdefault(d, Counter())[done[g][0]] += 1
+        for d, end in enumerate(disc or []):
+            g = nearest_end(gt, int(end))
+            if g is not None:
+                end_votes.setdefault(d, Counter())[g] += 1
         for g, (k, _) in enumerate(done):
             if g not in hit:
                 unmatched[gt_names[k]] += 1
@@ -128,7 +153,9 @@ def stage_recall(
         discovered_segments=n_disc,
         num_gt_stages=len(gt_names),
         num_discovered_stages=num_discovered_stages,
-        stage_map={d: c.most_common(1)[0][0] for d, c in votes.items()},
+        stage_map={d: c.most_common(1)[0][0] for d, c in sorted(votes.items())}
+        | {d: c.most_common(1)[0][0] for d, c in end_votes.items() if d not in votes},
+        end_mapped=sorted(d for d in end_votes if d not in votes),
         unmatched_gt=dict(unmatched.most_common()),
         demos=len(gt_ends),
     )

@@ -11,8 +11,8 @@ Inner wrappers leave the reward untouched and report their term in ``info["rewar
 :class:`IntrinsicReward` reads the terms present (a missing one counts 0) and returns the
 combined reward. Each wrapper holds the batched term of :mod:`evovla_sb3.rewards.terms` with one
 env, so the math is the same code the VecEnv wrapper runs. For many envs prefer
-:class:`~evovla_sb3.wrappers.vec.VecEvoVLAReward`: one scorer call and one world-model update
-per step for the whole batch instead of one per env.
+:class:`~evovla_sb3.wrappers.vec.VecEvoVLAReward`: one scorer call per step and one world-model
+update per ``update_every`` steps for the whole batch instead of one per env.
 """
 
 from __future__ import annotations
