@@ -11,6 +11,7 @@ from gymnasium import spaces
 from test_policy import SMALL
 from tiny_scorer import TinyScorer
 
+from evovla_sb3.data.augment import random_shift
 from evovla_sb3.data.demos import Demo
 from evovla_sb3.data.stats import NormalizeAction, Normalizer, load_task_stats
 from evovla_sb3.envs import make_env, task_class
@@ -160,6 +161,43 @@ def test_bc_loss_falls_and_critic_warmup_leaves_the_actor_alone():
     assert critic["v_e"][-1] < 0.5 * critic["v_e"][0]
     with th.no_grad():
         assert th.equal(policy.predict_action_chunk(obs), chunk_before)
+
+
+def test_bc_with_random_shift_still_learns_and_is_seeded():
+    data = bc.replay_demos(
+        [fake_demo(i, 30, i) for i in range(3)], Normalizer.for_task("stack"), 8, 0.99
+    )
+    runs = []
+    for _ in range(2):
+        policy = policy_for(data)
+        before = bc.bc_l1(policy, data)
+        losses = bc.behaviour_clone(policy, data, epochs=15, batch_size=16, lr=3e-3, shift=2)
+        runs.append(losses)
+        # the images are uniform per frame, so a shift keeps their content: BC still fits
+        assert bc.bc_l1(policy, data) < 0.5 * before
+    assert runs[0] == runs[1]  # same seed, same shifts
+
+
+def test_random_shift_translates_each_image_by_at_most_shift_pixels():
+    x = th.zeros(3, 2, 1, 9, 9)
+    x[..., 4, 4] = 1.0  # one bright pixel in the middle of each image
+    out = random_shift(x, 2, th.Generator().manual_seed(0))
+    assert out.shape == x.shape
+    where = [divmod(int(img.argmax()), 9) for img in out.reshape(6, 81)]
+    assert all(2 <= r <= 6 and 2 <= c <= 6 for r, c in where)
+    assert len(set(where)) > 1  # images get their own offsets
+    assert th.equal(out.sum(dim=(-1, -2)), x.sum(dim=(-1, -2)))  # nothing lost off the edge
+    again = random_shift(x, 2, th.Generator().manual_seed(0))
+    assert th.equal(out, again)
+
+
+def test_augment_module_doctests():
+    import doctest
+
+    from evovla_sb3.data import augment
+
+    result = doctest.testmod(augment)
+    assert result.attempted >= 2 and result.failed == 0
 
 
 def test_replay_refuses_a_policy_of_other_keys():

@@ -23,6 +23,7 @@ import contextlib
 import os
 import weakref
 from abc import ABC, abstractmethod
+from collections.abc import Callable, Sequence
 from typing import Any, ClassVar
 
 import gymnasium as gym
@@ -136,6 +137,9 @@ class DiscoverseEnv(gym.Env, ABC):
         image_size: camera resolution, an int or ``(height, width)``, 16..1024 (default 128).
         render_mode: ``None`` or ``"rgb_array"`` (the third-person view at ``render_size``).
         render_size: ``(height, width)`` of :meth:`render` frames (default 256x256).
+        scene_edits: callables that edit the parsed ``mujoco.MjSpec`` before it compiles, in
+            order (e.g. :class:`~evovla_sb3.deploy.sim_tags.TagScene`: AprilTags and a tag
+            camera); default none.
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 20}
@@ -152,6 +156,7 @@ class DiscoverseEnv(gym.Env, ABC):
         image_size: int | tuple[int, int] = 128,
         render_mode: str | None = None,
         render_size: int | tuple[int, int] = 256,
+        scene_edits: Sequence[Callable[[mujoco.MjSpec], None]] = (),
     ):
         if obs_mode not in OBS_MODES:
             raise InvalidObsModeError(
@@ -163,7 +168,7 @@ class DiscoverseEnv(gym.Env, ABC):
             )
         self.obs_mode, self.render_mode = obs_mode, render_mode
         self.image_hw, self.render_hw = _image_hw(image_size), _image_hw(render_size)
-        self.model = build_model(self.scene())
+        self.model = build_model(self.scene(), scene_edits)
         self.data = mujoco.MjData(self.model)
         self.physics = Physics(self.model, self.data, self.object_names)
         self.stages: list[Stage] = self.ground_truth_stages()

@@ -8,6 +8,7 @@ from the robot, z up.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import mujoco
@@ -100,6 +101,12 @@ def build_xml(spec: SceneSpec, model_name: str = "discoverse_l") -> str:
 </mujoco>"""
 
 
-def build_model(spec: SceneSpec) -> mujoco.MjModel:
-    """Compile ``spec`` into an ``MjModel``."""
-    return mujoco.MjModel.from_xml_string(build_xml(spec))
+def build_model(spec: SceneSpec, edits: Sequence[Callable[[mujoco.MjSpec], None]] = ()):
+    """Compile ``spec`` into an ``MjModel``; each of ``edits`` may change the parsed
+    ``MjSpec`` first (e.g. :class:`~evovla_sb3.deploy.sim_tags.TagScene` adds AprilTags)."""
+    if not edits:
+        return mujoco.MjModel.from_xml_string(build_xml(spec))
+    mjspec = mujoco.MjSpec.from_string(build_xml(spec))
+    for edit in edits:
+        edit(mjspec)
+    return mjspec.compile()

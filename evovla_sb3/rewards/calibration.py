@@ -47,6 +47,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
+from evovla_sb3.data.augment import random_shift
 from evovla_sb3.data.collect import expert_demo
 from evovla_sb3.data.demos import Demo
 from evovla_sb3.envs import make_env, task_class
@@ -340,17 +341,6 @@ def calibration_loss(
     return loss, {"ce": float(ce.detach().mean()), "hinge": float(hinge.detach().mean())}
 
 
-def _augment(x: torch.Tensor, shift: int, gen: torch.Generator) -> torch.Tensor:
-    """Random translation by up to ``shift`` px per frame and view (edge pixels repeated)."""
-    if shift <= 0:
-        return x
-    n, v, c, h, w = x.shape
-    flat = F.pad(x.reshape(n * v, c, h, w), (shift,) * 4, mode="replicate")
-    off = torch.randint(0, 2 * shift + 1, (n * v, 2), generator=gen)
-    out = torch.stack([flat[i, :, a : a + h, b : b + w] for i, (a, b) in enumerate(off.tolist())])
-    return out.reshape(n, v, c, h, w)
-
-
 def train_evaluator(
     evaluator: CompactEvaluator,
     dictionary,
@@ -383,7 +373,7 @@ def train_evaluator(
         for b in range(steps_per_epoch):
             batch = order[b * config.batch_size : (b + 1) * config.batch_size]
             x = tower.preprocess(torch.from_numpy(images[batch.numpy()]))
-            x = _augment(x, config.shift, gen)
+            x = random_shift(x, config.shift, gen)
             emb = F.normalize(tower.forward_preprocessed(x), dim=-1)
             loss, _ = calibration_loss(
                 emb,

@@ -317,6 +317,7 @@ class EvoVLAShaping:
                 rows = np.flatnonzero(moved)
                 z_new, ok_new = self._z(rows, [self.stage.target(i) for i in rows], read_next)
                 z_next[moved] = z_new[moved]
+                ok[moved] &= ok_new[moved]  # the new target may be out of sight
             self.curiosity.observe(z_next, ok)
             self.curiosity.has_prev &= ok
         r_prog = np.zeros(n)

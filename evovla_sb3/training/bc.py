@@ -32,8 +32,10 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.policies import BaseModel
+from stable_baselines3.common.preprocessing import is_image_space
 from torch.nn import functional as F
 
+from evovla_sb3.data.augment import random_shift
 from evovla_sb3.errors import EvoVLAError
 from evovla_sb3.wrappers.providers import ObservationImageProvider, ObservationPoseProvider
 
@@ -269,6 +271,7 @@ def behaviour_clone(
     lr: float = 1e-3,
     seed: int = 0,
     progress=None,
+    shift: int = 0,
 ) -> list[float]:
     """L1 regression of ``policy``'s action chunk onto ``data.chunks``; mean loss per epoch.
 
@@ -278,8 +281,11 @@ def behaviour_clone(
         epochs: passes over the data, int >= 0.
         batch_size: samples per Adam step, int >= 1.
         lr: Adam learning rate (a separate optimizer: PPO's keeps its own state).
-        seed: seeds the minibatch order.
+        seed: seeds the minibatch order and the augmentation.
         progress: optional ``(rich Progress, task id)`` advanced per minibatch.
+        shift: random-shift augmentation of every camera image by up to ``shift`` px
+            (:func:`~evovla_sb3.data.augment.random_shift`), int >= 0; 0 trains on the frames
+            as recorded.
     """
     if data.chunks.shape[1] != policy.chunk_size:
         raise BCError(
@@ -291,13 +297,18 @@ def behaviour_clone(
     params = [p for n, p in policy.named_parameters() if not n.startswith(skip)]
     opt = th.optim.Adam(params, lr=lr)
     gen = th.Generator().manual_seed(int(seed))
+    cameras = [k for k, space in policy.observation_space.spaces.items() if is_image_space(space)]
     targets = th.as_tensor(data.chunks, device=policy.device)
     policy.set_training_mode(True)
     history = []
     for _ in range(epochs):
         total, count = 0.0, 0
         for rows in _minibatches(len(data), batch_size, gen):
-            pred = policy.predict_action_chunk(_batch(obs, rows, policy.device))
+            batch = _batch(obs, rows, policy.device)
+            for key in cameras if shift > 0 else ():
+                # float 0-255: SB3's preprocessing divides image observations by 255 either way
+                batch[key] = random_shift(batch[key].float(), shift, gen)
+            pred = policy.predict_action_chunk(batch)
             loss = F.l1_loss(pred, targets[rows])
             opt.zero_grad()
             loss.backward()

@@ -103,6 +103,8 @@ class TrainConfig:
         demos: scripted demonstrations collected for BC and calibration, int >= 1.
         calibrate_epochs: compact-evaluator training epochs, int >= 1.
         bc_epochs: behaviour-cloning epochs, int >= 0 (0 skips BC).
+        bc_shift: random-shift augmentation of the camera images during BC, px, int in [0, 16]
+            (0, the default: none; measured at 4 px on Stack with 20 demos, docs/training.md).
         bc_log_std: Gaussian log-std set after BC, in [-5, 1] (DESIGN: about -2).
         critic_warmup_epochs: value-head regression epochs after BC, int >= 0.
         eval_episodes: final evaluation episodes, int >= 1 (held-out seeds).
@@ -124,8 +126,8 @@ class TrainConfig:
 
     task: str = "stack"
     baseline: str = "evovla"
-    # sized for <= 20 min on 2 CPU cores (measured: ~75 PPO steps/s with the full shaping at
-    # 64 px and 4 envs; a failed 400-step evaluation batch of 4 episodes takes ~20 s)
+    # sized for <= 20 min on 2 CPU cores (measured 2026-12-15: ~85 PPO steps/s with the full
+    # shaping at 64 px and 4 envs; a failed 400-step evaluation batch of 4 episodes takes ~21 s)
     total_steps: int = 24576
     seed: int = 0
     n_envs: int = 4
@@ -133,9 +135,10 @@ class TrainConfig:
     demos: int = 20
     calibrate_epochs: int = 6
     bc_epochs: int = 20
+    bc_shift: int = 0
     bc_log_std: float = -2.0
     critic_warmup_epochs: int = 3
-    eval_episodes: int = 32
+    eval_episodes: int = 50
     eval_every: int = 4096
     periodic_eval_episodes: int = 4
     checkpoint_every: int = 4096
@@ -160,6 +163,7 @@ _INTS = {
     "demos": (1, None),
     "calibrate_epochs": (1, None),
     "bc_epochs": (0, None),
+    "bc_shift": (0, 16),
     "critic_warmup_epochs": (0, None),
     "eval_episodes": (1, None),
     "eval_every": (0, None),

@@ -386,7 +386,12 @@ def _warm_start(run: _Run, console: Console) -> None:
         bc_bar = progress.add_task("BC (minibatches)", total=batches)
         before = bc.bc_l1(policy, data)
         losses = bc.behaviour_clone(
-            policy, data, config.bc_epochs, seed=config.seed, progress=(progress, bc_bar)
+            policy,
+            data,
+            config.bc_epochs,
+            seed=config.seed,
+            progress=(progress, bc_bar),
+            shift=config.bc_shift,
         )
     bc.set_log_std(policy, config.bc_log_std)
     critic = bc.warm_up_critics(

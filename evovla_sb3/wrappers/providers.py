@@ -158,8 +158,10 @@ class PoseProvider(ABC):
         return 1
 
     @abstractmethod
-    def __call__(self, obs: Any, info: dict, target: str | None) -> tuple[Pose, Pose]:
-        """``(ee_pose, object_pose)`` for ``target`` (``None``: the provider's default object)."""
+    def __call__(self, obs: Any, info: dict, target: str | None) -> tuple[Pose, Pose] | None:
+        """``(ee_pose, object_pose)`` for ``target`` (``None``: the provider's default object),
+        or None when the poses cannot be seen this step (e.g. the target's AprilTag is
+        occluded): POE then skips that transition and the next one."""
 
 
 class ObservationPoseProvider(PoseProvider):

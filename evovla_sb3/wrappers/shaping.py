@@ -182,27 +182,32 @@ class PoseCuriosity(gym.Wrapper, gym.utils.RecordConstructorArgs):
             return None
         return self._targets[int(info[key])]
 
-    def _z(self, obs, info, target) -> np.ndarray:
-        (p, q), (op, oq) = self.poses(obs, info, target)
+    def _z(self, obs, info, target) -> tuple[np.ndarray, np.ndarray]:
+        """``z`` ``(1, 6)`` and whether the provider saw the poses ``(1,)``."""
+        poses = self.poses(obs, info, target)
+        if poses is None:  # e.g. the target's tag is occluded: no transition this step
+            return np.zeros((1, 6)), np.zeros(1, bool)
+        (p, q), (op, oq) = poses
         sym = self.poses.yaw_symmetry(target)
-        return relative_pose_batch([p], [q], [op], [oq], [sym])
+        return relative_pose_batch([p], [q], [op], [oq], [sym]), np.ones(1, bool)
 
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
         self.term.reset()
-        self.term.observe(self._z(obs, info, self._target(info, "stage")))
+        self.term.observe(*self._z(obs, info, self._target(info, "stage")))
         return obs, info
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
-        z_next = self._z(obs, info, self._target(info, "stage_scored"))
-        out = self.term.step(np.asarray(action, np.float32)[None], z_next)
+        z_next, seen = self._z(obs, info, self._target(info, "stage_scored"))
+        out = self.term.step(np.asarray(action, np.float32)[None], z_next, seen)
         info["reward_curiosity"] = float(out["r_cur"][0])
         info["reward_progress_base"] = float(out["r_base"][0])
         info["poe_loss"] = float(out["loss_forward"])
         if info.get("stage_advanced"):
-            z_next = self._z(obs, info, self._target(info, "stage"))
-        self.term.observe(z_next)
+            z_next, seen = self._z(obs, info, self._target(info, "stage"))
+        self.term.has_prev &= seen
+        self.term.observe(z_next, seen)
         self.term.launch()  # the world models' gradient step overlaps what runs next
         return obs, reward, terminated, truncated, info
 

@@ -118,6 +118,8 @@ class VecEvoVLAReward(VecEnvWrapper):
             if terminal is not None and terminal[i] and not provider.reads_observation:
                 return None  # the sub-env has reset: its terminal state is gone
             pose = provider(observations[i], infos[i], target)
+            if pose is None:  # the provider cannot see them this step (e.g. a lost tag)
+                return None
             return (*pose, provider.yaw_symmetry(target))
 
         return read

@@ -1,0 +1,1 @@
+"""Deployment: AprilTag object poses (``tags``) and their simulated counterpart (``sim_tags``)."""
