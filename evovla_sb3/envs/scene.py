@@ -109,4 +109,6 @@ def build_model(spec: SceneSpec, edits: Sequence[Callable[[mujoco.MjSpec], None]
     mjspec = mujoco.MjSpec.from_string(build_xml(spec))
     for edit in edits:
         edit(mjspec)
-    return mjspec.compile()
+    # compiled from the edited spec's XML rather than by mjspec.compile(), so the model does not
+    # depend on the spec's lifetime (one CI run aborted as a test's spec-compiled model was freed)
+    return mujoco.MjModel.from_xml_string(mjspec.to_xml(), assets=dict(mjspec.assets))
