@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import json
 import math
+import weakref
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -273,6 +274,27 @@ def _tuples(d: dict) -> dict:
 
 
 # -- estimation ---------------------------------------------------------------------------------
+def _free_detector(detector) -> None:
+    """Free a ``pupil_apriltags.Detector`` in the apriltag library's order.
+
+    The library wants ``apriltag_detector_destroy`` first (it reads each family's decode table
+    while clearing them) and the families after. ``Detector.__del__`` (pupil-apriltags 1.0.4)
+    destroys the families first, a use-after-free that segfaulted a CI run as a detector was
+    collected; freeing here and clearing the pointer leaves its ``__del__`` nothing to do.
+    """
+    ptr = getattr(detector, "tag_detector_ptr", None)
+    if ptr is None:
+        return
+    lib = detector.libc
+    lib.apriltag_detector_destroy.restype = None
+    lib.apriltag_detector_destroy(ptr)
+    for family, handle in detector.tag_families.items():
+        destroy = getattr(lib, f"{family}_destroy")
+        destroy.restype = None
+        destroy(handle)
+    detector.tag_detector_ptr = None
+
+
 @dataclass(frozen=True)
 class TagPose:
     """An object pose recovered from one tag detection (base frame)."""
@@ -315,9 +337,11 @@ class AprilTagPoseEstimator:
     def _make_detector(self):
         from pupil_apriltags import Detector
 
-        return Detector(
+        detector = Detector(
             families=self.config.family, nthreads=self.threads, quad_decimate=self.decimate
         )
+        weakref.finalize(self, _free_detector, detector)
+        return detector
 
     # the detector holds a C pointer: copies and pickles (wrapper specs, subprocess VecEnvs)
     # carry the settings and build their own
