@@ -1,1 +1,2 @@
-"""Deployment: AprilTag object poses (``tags``) and their simulated counterpart (``sim_tags``)."""
+"""Deployment: the robot interface (``robot``), the safety monitor (``safety``), AprilTag object
+poses (``tags``, ``provider``) and their simulated counterpart (``sim_tags``)."""
