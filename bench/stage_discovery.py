@@ -23,7 +23,7 @@ from rich.table import Table
 
 from evovla_sb3.data.collect import collect_demos
 from evovla_sb3.data.demos import Manifest
-from evovla_sb3.envs import TASKS
+from evovla_sb3.envs import DISCOVERSE_L
 from evovla_sb3.stages.pipeline import discover_folder, load_shipped_dictionary, recall_folder
 from evovla_sb3.stages.qc import check_dictionary
 
@@ -66,7 +66,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--root", type=Path, default=Path("demos"))
     parser.add_argument("--episodes", type=int, default=50)
-    parser.add_argument("--tasks", nargs="+", default=list(TASKS), choices=list(TASKS))
+    tasks = list(DISCOVERSE_L)
+    parser.add_argument("--tasks", nargs="+", default=tasks, choices=tasks)
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
     console = Console(stderr=True)

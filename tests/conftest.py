@@ -16,6 +16,26 @@ from evovla_sb3.envs.expert import ScriptedExpert  # noqa: E402
 
 ALL_TASKS = list(TASKS)
 
+#: an `evovla train` config small enough for tests (32 px, 2 demos, 64 PPO steps, 40-step episodes)
+TINY_TRAIN = {
+    "task": "stack",
+    "total_steps": 64,
+    "n_envs": 2,
+    "image_size": 32,
+    "demos": 2,
+    "calibrate_epochs": 1,
+    "near_miss_episodes": 0,
+    "bc_epochs": 2,
+    "critic_warmup_epochs": 1,
+    "eval_episodes": 2,
+    "eval_every": 32,
+    "periodic_eval_episodes": 2,
+    "checkpoint_every": 32,
+    "max_episode_steps": 40,
+    "features_dim": 32,
+    "ppo": {"n_steps": 16, "batch_size": 16, "n_epochs": 1},
+}
+
 
 @pytest.fixture(scope="module")
 def one_torch_thread():

@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import TINY_TRAIN
 from typer.testing import CliRunner
 
 from evovla_sb3.cli import app
@@ -24,24 +25,7 @@ from evovla_sb3.training.bundle import latest_bundle, load_bundle
 
 runner = CliRunner()
 
-TINY = {
-    "task": "stack",
-    "total_steps": 64,
-    "n_envs": 2,
-    "image_size": 32,
-    "demos": 2,
-    "calibrate_epochs": 1,
-    "near_miss_episodes": 0,
-    "bc_epochs": 2,
-    "critic_warmup_epochs": 1,
-    "eval_episodes": 2,
-    "eval_every": 32,
-    "periodic_eval_episodes": 2,
-    "checkpoint_every": 32,
-    "max_episode_steps": 40,
-    "features_dim": 32,
-    "ppo": {"n_steps": 16, "batch_size": 16, "n_epochs": 1},
-}
+TINY = TINY_TRAIN
 
 
 def _json_line(result) -> dict:

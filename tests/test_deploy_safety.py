@@ -71,7 +71,7 @@ def test_non_finite_actions_stop_the_episode_until_reset():
         ({"stamp": 100.0}, 101.0, "stop_stale_observation"),
         ({"joint_velocities": np.array([0, 0, 3.5, 0, 0, 0])}, 100.0, "stop_joint_velocity"),
         ({"gripper_force": 40.0}, 100.0, "stop_gripper_force"),
-        ({"ee_position": np.array([0.3, 0.0, -0.01])}, 100.0, "stop_workspace"),
+        ({"ee_position": np.array([0.3, 0.0, -0.02])}, 100.0, "stop_workspace"),
     ],
 )
 def test_each_watched_limit_stops_with_its_reason(obs, now, kind):
@@ -114,7 +114,7 @@ def test_fuzz_thousands_of_random_and_adversarial_actions_on_the_sim_robot():
     monitor = SafetyMonitor(LIMITS)
     rng = np.random.default_rng(0)
     low, high = np.array(LIMITS.workspace_low), np.array(LIMITS.workspace_high)
-    violations, stops, sent, speeds = [], 0, 0, []
+    violations, stops, sent, speeds, heights = [], 0, 0, [], []
     obs = robot.observe()
     for t in range(2500):
         kind = t % 5
@@ -149,6 +149,7 @@ def test_fuzz_thousands_of_random_and_adversarial_actions_on_the_sim_robot():
         sent += 1
         obs = robot.observe()
         speeds.append(float(np.max(np.abs(obs.joint_velocities))))
+        heights.append(float(obs.ee_position[2]))
         if np.any(obs.ee_position < low) or np.any(obs.ee_position > high):
             violations.append((t, "TCP outside the workspace", obs.ee_position.round(4).tolist()))
         if speeds[-1] > LIMITS.max_joint_velocity:
@@ -158,7 +159,9 @@ def test_fuzz_thousands_of_random_and_adversarial_actions_on_the_sim_robot():
             monitor.reset()
             obs = robot.observe()
     robot.close()
-    print(f"sent {sent}, stops {stops}, max joint speed {max(speeds):.2f} rad/s")
+    print(f"sent {sent}, stops {stops}, max joint speed {max(speeds):.2f} rad/s, lowest TCP "
+          f"{min(heights) * 1000:.1f} mm")  # fmt: skip
+    assert min(heights) > 0.0  # the box's floor is under the table top: never into the table
     assert sent > 2000 and stops > 10  # the NaN / inf actions stopped their episodes
     assert violations == [], violations[:10]
     kinds = {i.kind for i in monitor.log}

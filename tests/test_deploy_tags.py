@@ -89,7 +89,7 @@ def test_config_round_trips_and_bad_configs_name_the_fix(tagged_stack, tmp_path)
         with pytest.raises(TagConfigError, match=match) as err:
             TagConfig.load(f)
         assert str(f) in str(err.value)
-    with pytest.raises(TagConfigError, match="no such file"):
+    with pytest.raises(TagConfigError, match="does not exist"):
         TagConfig.load(tmp_path / "missing.toml")
 
 
@@ -166,3 +166,21 @@ def test_module_doctests(module):
 
     result = doctest.testmod(importlib.import_module(f"evovla_sb3.deploy.{module}"))
     assert result.attempted >= 1 and result.failed == 0
+
+
+def test_the_apriltag_librarys_printf_noise_is_muted(capfd):
+    """Its C-level prints (pose ambiguity notes) must not flood the deployment's output."""
+    import ctypes
+
+    from evovla_sb3.deploy.tags import _c_output_muted
+
+    libc = ctypes.CDLL(None)
+    with _c_output_muted():
+        libc.printf(b"Error, more than one new minima found.\n")
+        libc.dprintf(2, b"Error, more than one new minima found.\n")
+    libc.printf(b"after\n")
+    libc.dprintf(2, b"after on stderr\n")
+    libc.fflush(None)
+    captured = capfd.readouterr()
+    assert "minima" not in captured.out + captured.err
+    assert "after" in captured.out and "after on stderr" in captured.err

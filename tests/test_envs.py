@@ -9,6 +9,7 @@ import sys
 import gymnasium as gym
 import numpy as np
 import pytest
+from conftest import run_expert
 from gymnasium.utils.env_checker import check_env as gym_check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
@@ -21,8 +22,18 @@ from evovla_sb3.errors import (
     UnknownTaskError,
 )
 
-EXPECTED_STAGES = {"stack": 18, "jujube_cup": 19, "block_bridge": 79}
-EXPECTED_CAPS = {"stack": 400, "jujube_cup": 400, "block_bridge": 800}
+EXPECTED_STAGES = {"stack": 18, "jujube_cup": 19, "block_bridge": 79, "stack_reversed": 18}
+EXPECTED_CAPS = {"stack": 400, "jujube_cup": 400, "block_bridge": 800, "stack_reversed": 400}
+
+
+def test_stack_reversed_builds_the_tower_the_other_way():
+    env = make_env("stack_reversed", obs_mode="state")
+    _, infos, _ = run_expert(env, seed=0)
+    assert infos[-1]["is_success"]
+    ph = env.unwrapped.physics
+    heights = {name: ph.pos(name)[2] for name in ("cube_a", "cube_b", "cube_c")}
+    assert heights["cube_c"] < heights["cube_b"] < heights["cube_a"]  # C at the bottom
+    env.close()
 
 
 @pytest.mark.parametrize("obs_mode", ["state", "pixels", "both"])

@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 from evovla_sb3.cli import app
 from evovla_sb3.data.collect import collect_demos
 from evovla_sb3.data.demos import EVAL_ONLY
-from evovla_sb3.envs import TASKS
+from evovla_sb3.envs import DISCOVERSE_L
 from evovla_sb3.stages.dictionary import StageDictionary, Triplet
 from evovla_sb3.stages.offline import align, expand, merge_repeats, stage_ends
 from evovla_sb3.stages.pipeline import discover_folder, load_shipped_dictionary, recall_folder
@@ -203,7 +203,7 @@ def test_discover_cli_bad_input(stack_demos, tmp_path):
 
 
 # -- the shipped dictionaries --------------------------------------------------------------------
-@pytest.mark.parametrize("task", list(TASKS))
+@pytest.mark.parametrize("task", DISCOVERSE_L)
 def test_shipped_dictionaries_load_and_pass_qc(task):
     dictionary = load_shipped_dictionary(task)
     assert dictionary.task_name == task

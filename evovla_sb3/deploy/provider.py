@@ -39,7 +39,7 @@ class AprilTagPoseProvider(PoseProvider):
     Args:
         estimator: the tag camera's :class:`AprilTagPoseEstimator`.
         ee: ``(key, start)`` of the gripper pose in the observation (our tasks: the TCP pose
-            at ``proprio[7:14]``).
+            at ``proprio[7:14]``), or ``(obs, info) -> 7 numbers``.
         image: ``(obs, info) -> frame``; default ``obs["tag_image"]``.
         default: object used when a stage names no target (default: the config's first).
         symmetry: object name -> yaw symmetry order folded by POE (missing names: 1).
@@ -50,7 +50,7 @@ class AprilTagPoseProvider(PoseProvider):
     def __init__(
         self,
         estimator: AprilTagPoseEstimator,
-        ee: tuple[str, int] = ("proprio", 7),
+        ee: tuple[str, int] | Callable[[Any, dict], np.ndarray] = ("proprio", 7),
         image: Callable[[Any, dict], np.ndarray] | None = None,
         default: str | None = None,
         symmetry: dict[str, int] | None = None,
@@ -64,6 +64,17 @@ class AprilTagPoseProvider(PoseProvider):
         self._poses: dict[str, TagPose] = {}
         self.detections = 0  # frames detected so far (one per distinct observation)
         self.lost = 0  # requests whose target tag was not seen
+
+    @classmethod
+    def for_robot_env(cls, estimator: AprilTagPoseEstimator, **kwargs) -> AprilTagPoseProvider:
+        """Reads a :class:`~evovla_sb3.deploy.env.RobotEnv`'s ``info``: the raw TCP pose
+        ``ee_pose`` and the ``tag_image`` (the policy's ``proprio`` is normalized by then)."""
+        return cls(
+            estimator,
+            ee=lambda obs, info: info["ee_pose"],
+            image=lambda obs, info: info[TAG_IMAGE_KEY],
+            **kwargs,
+        )
 
     def yaw_symmetry(self, target: str | None) -> int:
         return self.symmetry.get(target or self.default, 1)
@@ -89,6 +100,9 @@ class AprilTagPoseProvider(PoseProvider):
         if seen is None:
             self.lost += 1
             return None
-        key, start = self.ee
-        ee = np.asarray(obs[key][start : start + 7], dtype=np.float64)
+        if callable(self.ee):
+            ee = np.asarray(self.ee(obs, info), dtype=np.float64)
+        else:
+            key, start = self.ee
+            ee = np.asarray(obs[key][start : start + 7], dtype=np.float64)
         return (ee[:3], ee[3:7]), (seen.position, seen.quaternion)

@@ -1,16 +1,21 @@
 """The robot interface a deployment drives, and its simulated implementation on our tasks.
 
-A :class:`Robot` has four verbs: :meth:`~Robot.observe` (cameras, arm state, a time stamp),
+A :class:`Robot` has four verbs, :meth:`~Robot.observe` (cameras, arm state, a time stamp),
 :meth:`~Robot.act` (one 7-D end-effector delta action of our tasks' layout, see
 :mod:`evovla_sb3.envs.controller`: translation 2 cm and rotation 0.1 rad per step at |a| = 1,
 gripper -1 closed .. +1 open), :meth:`~Robot.stop` (hold still now) and
-:meth:`~Robot.reset_by_operator` (a person puts the scene back; in simulation, a reset).
+:meth:`~Robot.reset_by_operator` (a person puts the scene back; in simulation, a reset), and
+declares its ``observation_space`` (the task's pixels space), how success is judged
+(:meth:`~Robot.success`: an operator on a real robot) and the frames it records
+(:meth:`~Robot.camera_frames`). :class:`~evovla_sb3.deploy.env.RobotEnv` turns it into a
+gymnasium env with the safety monitor on every step.
 
 Adapter point for a real arm: subclass :class:`Robot`, fill :class:`RobotObservation` from the
 SDK (joint encoders, the TCP pose from its forward kinematics, cameras, the gripper's force if
 it reports one, the SDK's time stamp) and turn :meth:`Robot.act`'s delta into the SDK's
 Cartesian command; the :class:`~evovla_sb3.deploy.safety.SafetyMonitor` sits between the policy
-and :meth:`Robot.act` and needs nothing else.
+and :meth:`Robot.act` and needs nothing else. ``evovla deploy --robot mypkg.arm:MyRobot`` builds
+it as ``MyRobot(task=..., image_size=..., tag_scene=None, seed=...)``.
 
 >>> robot = SimRobot("stack", image_size=32)
 >>> obs = robot.observe()
@@ -25,6 +30,9 @@ import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 
+import cv2
+import gymnasium as gym
+import mujoco
 import numpy as np
 
 from evovla_sb3.envs import make_env
@@ -65,6 +73,9 @@ class Robot(ABC):
     """A robot a policy can be deployed to (see the module docstring for the adapter point)."""
 
     control_hz: float = 20.0
+    #: the task's pixels observation space (``image``, ``wrist_image``, ``proprio``)
+    observation_space: gym.spaces.Dict
+    instruction: str | None = None
 
     @abstractmethod
     def observe(self) -> RobotObservation:
@@ -81,6 +92,24 @@ class Robot(ABC):
     @abstractmethod
     def reset_by_operator(self, seed: int | None = None) -> None:
         """Have the scene put back for a new episode (a person on a real robot)."""
+
+    @abstractmethod
+    def success(self, obs: RobotObservation) -> bool:
+        """Whether the task is done now (a real robot asks its operator or a success detector)."""
+
+    def episode_over(self) -> bool:
+        """Whether the robot ended the episode on its own (e.g. the simulator's time limit)."""
+        return False
+
+    def camera_frames(self, size: tuple[int, int]) -> dict[str, np.ndarray]:
+        """Third-person and wrist frames to record, ``(H, W, 3)`` uint8 (default: the last
+        observation's images resized)."""
+        images = self.observe().images
+        h, w = size
+        return {
+            "third_person": cv2.resize(images["image"], (w, h)),
+            "wrist": cv2.resize(images["wrist_image"], (w, h)),
+        }
 
     def close(self) -> None:  # noqa: B027 - optional
         """Release the robot's resources."""
@@ -105,6 +134,8 @@ class SimRobot(Robot):
         self.tag_scene = tag_scene
         self.task = task
         self._seed = int(seed)
+        self.observation_space = self.env.observation_space
+        self.instruction = self.base.instruction
         self._obs, self._info = self.env.reset(seed=self._seed)
         self.done = False
         self.steps = 0
@@ -151,6 +182,23 @@ class SimRobot(Robot):
         self._obs, self._info = self.env.reset(seed=self._seed)
         self.done = False
         self.steps = 0
+
+    def success(self, obs: RobotObservation) -> bool:
+        return bool(obs.info.get("is_success", False))
+
+    def episode_over(self) -> bool:
+        return self.done
+
+    def camera_frames(self, size: tuple[int, int]) -> dict[str, np.ndarray]:
+        return {c: self.base.render_camera(c, size) for c in ("third_person", "wrist")}
+
+    def occlude_tags(self, on: bool = True) -> None:
+        """Put a panel in front of the tag camera (True) or park it away (False), as a person
+        or the arm would block the view; needs a ``tag_scene``."""
+        if self.tag_scene is None:
+            raise ValueError("occlude_tags needs a SimRobot built with a tag_scene")
+        self.tag_scene.place_occluder(self.base.model, self.base.data, on)
+        mujoco.mj_kinematics(self.base.model, self.base.data)  # the next render sees it
 
     def close(self) -> None:
         self.env.close()

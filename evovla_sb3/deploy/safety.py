@@ -48,6 +48,8 @@ class SafetyLimits:
 
     Args:
         workspace_low, workspace_high: corners of the TCP's allowed box in the base frame, m.
+            The default floor, 1.5 cm under the table top, puts the commanded floor (with the
+            margin) 1.5 cm above it: our experts grasp 2.9 cm cubes with the TCP at 1.7 cm.
         workspace_margin: commands keep the TCP goal this far inside the box, m, >= 0. A
             blocked or contorted arm (pushing into the table, twisting at the same time) can sit
             up to the controller's re-anchoring distance (3 cm) from its goal, hence 0.03.
@@ -58,9 +60,12 @@ class SafetyLimits:
         max_gripper_force: finger force, N, > 0 (checked only where the robot reports it).
         max_observation_age: s, > 0.
         max_lost_tag_steps: consecutive steps without the needed tags before stopping, >= 1.
+            The default, 40 (2 s at 20 Hz), is 1.5x the longest gap with no tag detected that
+            the scripted Stack expert causes with the default tag camera (21-27 steps measured
+            over 6 episodes: the arm hides the cubes as it carries one over another).
     """
 
-    workspace_low: tuple[float, float, float] = (0.05, -0.35, 0.0)
+    workspace_low: tuple[float, float, float] = (0.05, -0.35, -0.015)
     workspace_high: tuple[float, float, float] = (0.60, 0.35, 0.45)
     workspace_margin: float = 0.03
     max_step_translation: float = 0.015
@@ -68,7 +73,7 @@ class SafetyLimits:
     max_joint_velocity: float = 3.0
     max_gripper_force: float = 30.0
     max_observation_age: float = 0.5
-    max_lost_tag_steps: int = 10
+    max_lost_tag_steps: int = 40
 
     def __post_init__(self) -> None:
         low, high = np.asarray(self.workspace_low, float), np.asarray(self.workspace_high, float)
@@ -97,6 +102,33 @@ class SafetyLimits:
                 raise SafetyError(f"SafetyLimits.{name}={value}: must be a finite number > 0")
         if self.max_lost_tag_steps < 1:
             raise SafetyError(f"max_lost_tag_steps={self.max_lost_tag_steps}: must be >= 1")
+
+    @classmethod
+    def load(cls, path) -> SafetyLimits:
+        """Read limits from a TOML / JSON file of these fields (missing ones keep defaults)::
+
+        workspace_low = [0.1, -0.3, 0.0]
+        workspace_high = [0.5, 0.3, 0.4]
+        max_lost_tag_steps = 20
+        """
+        from dataclasses import fields
+
+        from evovla_sb3.configfile import read_mapping
+
+        data = read_mapping(path, SafetyError, "safety limits file")
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise SafetyError(
+                f"{path}: unknown key {unknown[0]!r}; the limits are {', '.join(sorted(known))}"
+            )
+        for key in ("workspace_low", "workspace_high"):
+            if key in data:
+                data[key] = tuple(data[key])
+        try:
+            return cls(**data)
+        except TypeError as err:  # e.g. a string where a number belongs
+            raise SafetyError(f"{path}: {err}") from err
 
 
 @dataclass(frozen=True)

@@ -39,6 +39,9 @@ from evovla_sb3.deploy.tags import (
 __all__ = ["TAG_CAMERA", "TagCameraObservation", "TagScene"]
 
 TAG_CAMERA = "tag_camera"
+OCCLUDER = "tag_occluder"  # a mocap panel that can block the tag camera (SimRobot.occlude_tags)
+OCCLUDER_PARKED = (0.0, 0.0, -2.0)  # m, under the floor: out of every camera's view
+OCCLUDER_GAP = 0.05  # m, panel in front of the tag camera when it occludes
 PLATE_HALF_THICKNESS = 0.0002  # m; the plate is visual only (no contacts)
 # MuJoCo lays a 2D texture on a box's +z face with the image's columns running along -x and its
 # rows along +y (found from detections; tests/test_deploy_tags.py checks the recovered
@@ -136,11 +139,28 @@ class TagScene:
         spec.worldbody.add_camera(
             name=TAG_CAMERA, pos=centre, quat=matrix_to_quat(axes), fovy=self.fovy
         )
+        panel = spec.worldbody.add_body(
+            name=OCCLUDER, mocap=True, pos=OCCLUDER_PARKED, quat=matrix_to_quat(axes)
+        )
+        panel.add_geom(
+            type=mujoco.mjtGeom.mjGEOM_BOX,
+            size=[0.1, 0.1, 0.002],
+            rgba=[0.3, 0.3, 0.3, 1.0],
+            contype=0,
+            conaffinity=0,
+            group=1,
+        )
         glob = spec.visual.global_
         glob.offwidth, glob.offheight = (
             max(glob.offwidth, self.width),
             max(glob.offheight, self.height),
         )
+
+    def place_occluder(self, model: mujoco.MjModel, data: mujoco.MjData, on: bool) -> None:
+        """Move the occluding panel in front of the tag camera (``on``) or park it."""
+        centre, axes = self.camera_frame()
+        mocap = model.body_mocapid[model.body(OCCLUDER).id]
+        data.mocap_pos[mocap] = centre - OCCLUDER_GAP * axes[:, 2] if on else OCCLUDER_PARKED
 
     def config(self) -> TagConfig:
         """The :class:`TagConfig` of the last model this scene edited."""

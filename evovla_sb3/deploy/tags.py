@@ -27,15 +27,18 @@ Configs load from TOML or JSON (:meth:`TagConfig.load`); every bad value raises
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
+import functools
 import json
 import math
+import os
 import weakref
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import tomllib
 
 from evovla_sb3.errors import EvoVLAError
 
@@ -252,14 +255,9 @@ class TagConfig:
     @classmethod
     def load(cls, path: str | Path) -> TagConfig:
         """Read a TOML (``.toml``) or JSON file."""
-        path = Path(path)
-        if not path.is_file():
-            raise TagConfigError(f"{path}: no such file; write one (docs/deploy.md has an example)")
-        text = path.read_text()
-        try:
-            data = tomllib.loads(text) if path.suffix == ".toml" else json.loads(text)
-        except (tomllib.TOMLDecodeError, json.JSONDecodeError) as err:
-            raise TagConfigError(f"{path}: cannot be parsed ({err})") from err
+        from evovla_sb3.configfile import read_mapping
+
+        data = read_mapping(path, TagConfigError, "tag config (docs/deploy.md has an example)")
         return cls.from_dict(data, str(path))
 
     def save(self, path: str | Path) -> Path:
@@ -366,7 +364,9 @@ class AprilTagPoseEstimator:
             )
         out: dict[str, TagPose] = {}
         for size in sorted({t.size for t in self.config.tags}):
-            for det in self.detector.detect(gray, True, cam.params, size):
+            with _c_output_muted():
+                detections = self.detector.detect(gray, True, cam.params, size)
+            for det in detections:
                 spec = self._tags.get(int(det.tag_id))
                 if spec is None or spec.size != size or det.decision_margin < self.min_margin:
                     continue
@@ -385,3 +385,38 @@ class AprilTagPoseEstimator:
                 if best is None or pose.decision_margin > best.decision_margin:
                     out[spec.object] = pose
         return out
+
+
+@contextlib.contextmanager
+def _c_output_muted():
+    """Send the process's C-level stdout and stderr to /dev/null while the block runs.
+
+    The AprilTag library prints "Error, more than one new minima found." for every frame with
+    an ambiguous planar pose (common for small, distant tags): hundreds of lines over the
+    progress bars of a deployment. C stdio buffers, so it is flushed before the fds return.
+    """
+    libc = _libc()
+    if libc is None:
+        yield
+        return
+    libc.fflush(None)
+    saved = [os.dup(1), os.dup(2)]
+    quiet = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(quiet, 1)
+        os.dup2(quiet, 2)
+        yield
+    finally:
+        libc.fflush(None)
+        for fd, copy in zip((1, 2), saved, strict=True):
+            os.dup2(copy, fd)
+            os.close(copy)
+        os.close(quiet)
+
+
+@functools.cache
+def _libc():
+    try:
+        return ctypes.CDLL(None)
+    except OSError:  # no C library handle on this platform: leave stdout alone
+        return None

@@ -26,11 +26,21 @@ TASKS: dict[str, tuple[str, str, int]] = {
         "evovla_sb3.envs.tasks.block_bridge:BlockBridgeEnv",
         800,
     ),
+    "stack_reversed": (
+        "EvoVLA/StackReversed-v0",
+        "evovla_sb3.envs.tasks.stack:StackReversedEnv",
+        400,
+    ),
 }
 
 
+#: the paper's Discoverse-L tasks; each ships a stage dictionary and a compact evaluator (the
+#: others are variants for the unseen-task protocol: they get theirs from their own demos)
+DISCOVERSE_L = ("stack", "jujube_cup", "block_bridge")
+
+
 def register_envs() -> None:
-    """Register the three tasks (idempotent)."""
+    """Register every task (idempotent)."""
     for env_id, entry_point, cap in TASKS.values():
         if env_id not in gym.registry:
             gym.register(id=env_id, entry_point=entry_point, max_episode_steps=cap)

@@ -190,20 +190,31 @@ def evaluate_model(
 
 
 def evaluate_bundle(
-    path: str | Path, task: str, episodes: int, seed: int, on_episode=None
+    path: str | Path,
+    task: str,
+    episodes: int,
+    seed: int,
+    on_episode=None,
+    source=None,
+    other_task: bool = False,
 ) -> tuple[dict, PolicyEval]:
     """Evaluate a checkpoint bundle on ``task``: ``(json dict, PolicyEval)``.
 
+    ``source`` (an :class:`~evovla_sb3.training.envs.EnvSource`) runs it on other envs than our
+    simulator (a robot, one env); ``other_task`` allows a task the bundle was not trained on (the
+    unseen-task protocol's "before" figure: the bundle's own dictionary, normalization and HR
+    stage map, of its own task).
+
     Raises:
         BundleError: ``path`` is not a bundle.
-        CheckpointEvalError: the bundle was trained on another task.
+        CheckpointEvalError: the bundle was trained on another task (and not ``other_task``).
     """
     from evovla_sb3.training.bundle import load_bundle, restore_shaping
     from evovla_sb3.training.envs import make_venv, shaping_of
     from evovla_sb3.training.report import sample_efficiency
 
     bundle = load_bundle(path)
-    if bundle.task != task:
+    if bundle.task != task and not other_task:
         raise CheckpointEvalError(
             f"{path} is a checkpoint for task {bundle.task!r}, not {task!r}; pass --task "
             f"{bundle.task} or a bundle trained on {task}"
@@ -212,13 +223,14 @@ def evaluate_bundle(
     evaluator, dictionary = bundle.load_evaluator(), bundle.load_dictionary()
     venv = make_venv(
         task,
-        min(episodes, cfg.n_envs),
+        1 if source is not None else min(episodes, cfg.n_envs),
         cfg.image_size,
         bundle.stats,
         bundle.shaping_config,
         evaluator,
         dictionary,
         cfg.max_episode_steps,
+        source,
     )
     try:
         restore_shaping(shaping_of(venv), bundle.shaping_state(), episodes=False)

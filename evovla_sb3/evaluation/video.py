@@ -24,9 +24,19 @@ class EpisodeRecorder:
         self.frames: dict[str, list[np.ndarray]] = {c: [] for c in CAMERAS}
 
     def capture(self, env) -> None:
+        """Render both cameras of one of our envs (any wrapper stack) at :attr:`size`."""
         base = env.unwrapped
+        self.add({camera: base.render_camera(camera, self.size) for camera in CAMERAS})
+
+    def add(self, frames: dict[str, np.ndarray]) -> None:
+        """Append one frame per camera (``third_person``, ``wrist``), each ``(H, W, 3)`` uint8."""
         for camera in CAMERAS:
-            self.frames[camera].append(base.render_camera(camera, self.size))
+            self.frames[camera].append(np.asarray(frames[camera]))
+
+    def clear(self) -> None:
+        """Drop the frames collected so far."""
+        for frames in self.frames.values():
+            frames.clear()
 
     def save(self, stem: str) -> list[Path]:
         self.out_dir.mkdir(parents=True, exist_ok=True)

@@ -119,11 +119,11 @@ def regenerate_shipped(
     """Collect ``episodes`` demos per task into ``work_dir``, discover offline, QC, and write the
     package's shipped dictionaries. Raises if a dictionary is not QC-clean."""
     from evovla_sb3.data.collect import collect_demos
-    from evovla_sb3.envs import TASKS
+    from evovla_sb3.envs import DISCOVERSE_L
     from evovla_sb3.stages.qc import check_dictionary
 
     written = {}
-    for task in tasks or list(TASKS):
+    for task in tasks or DISCOVERSE_L:
         folder = Path(work_dir) / task
         collect_demos(task, episodes, folder, seed=SHIPPED_SEED, console=console)
         dictionary = discover_folder(task, folder)

@@ -24,7 +24,6 @@ Example ``train.toml``::
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import numbers
 from dataclasses import dataclass, field
@@ -280,23 +279,7 @@ def config_from_dict(data: dict, source: str | None = None) -> TrainConfig:
 
 def load_config(path: str | Path) -> TrainConfig:
     """Read a TOML (``.toml``) or JSON (``.json``) training config, validated."""
-    path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"config file {path} does not exist; pass --config with a .toml/.json")
-    text = path.read_text()
-    try:
-        if path.suffix == ".toml":
-            try:
-                import tomllib
-            except ImportError as exc:  # Python 3.10
-                raise ConfigError(f"{path}: TOML configs need Python 3.11+; use JSON") from exc
-            data = tomllib.loads(text)
-        elif path.suffix == ".json":
-            data = json.loads(text)
-        else:
-            raise ConfigError(f"{path}: unknown config format {path.suffix!r}; use .toml or .json")
-    except (ValueError, TypeError) as exc:
-        if isinstance(exc, ConfigError):
-            raise
-        raise ConfigError(f"{path} cannot be parsed: {exc}") from exc
+    from evovla_sb3.configfile import read_mapping
+
+    data = read_mapping(path, ConfigError, "config file")
     return config_from_dict(data, str(path))

@@ -7,29 +7,68 @@ the main process, DESIGN section 10); the ``evovla`` baseline adds ``VecEvoVLARe
 (the shaping keys and ``r_e`` / ``r_i`` in the infos; it needs the DummyVecEnv directly below
 it, for its simulator-reading pose providers); SB3's ``VecMonitor`` goes on top (episode length,
 return of the reward PPO sees, and ``is_success``). The baselines get no shaping.
+
+An :class:`EnvSource` swaps the simulator for another env of the same spaces, e.g. a robot
+under its safety monitor (:class:`~evovla_sb3.deploy.env.RobotEnv`), with the pose provider POE
+reads there (AprilTags): ``evovla deploy`` trains and evaluates through the same stack.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import gymnasium as gym
 from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
 
 from evovla_sb3.data.stats import NormalizeAction, NormalizeProprio
 from evovla_sb3.envs import make_env, task_class
 from evovla_sb3.rewards.shaping import ShapingConfig
 
-__all__ = ["TRAIN_SEED_OFFSET", "make_policy_env", "make_venv", "shaping_config_for"]
+__all__ = [
+    "TRAIN_SEED_OFFSET",
+    "EnvSource",
+    "make_policy_env",
+    "make_venv",
+    "shaping_config_for",
+]
 
 #: training envs reset from seeds ``seed + TRAIN_SEED_OFFSET + i`` (apart from demos and evals)
 TRAIN_SEED_OFFSET = 500_000
 
 
-def make_policy_env(task: str, image_size: int, stats: dict, max_episode_steps: int | None = None):
+@dataclass
+class EnvSource:
+    """Where the policy's envs come from when it is not our simulator.
+
+    Attributes:
+        make_env: ``(max_episode_steps) -> env`` with the pixels observation space of the task
+            (``image``, ``wrist_image``, raw ``proprio``) and its 7-D action space, in env units.
+        pose_provider: ``() -> PoseProvider`` (one per env) for POE, or None for the default
+            (which reads our simulator).
+    """
+
+    make_env: Callable[[int | None], gym.Env]
+    pose_provider: Callable[[], object] | None = None
+
+
+def make_policy_env(
+    task: str,
+    image_size: int,
+    stats: dict,
+    max_episode_steps: int | None = None,
+    source: EnvSource | None = None,
+):
     """One env as the policy sees it: pixels + normalized proprio, normalized actions.
 
-    ``max_episode_steps`` overrides the task's episode cap (None keeps it).
+    ``max_episode_steps`` overrides the task's episode cap (None keeps it); ``source`` replaces
+    the simulator.
     """
-    cap = {} if max_episode_steps is None else {"max_episode_steps": int(max_episode_steps)}
-    env = make_env(task, obs_mode="pixels", image_size=image_size, **cap)
+    if source is not None:
+        env = source.make_env(max_episode_steps)
+    else:
+        cap = {} if max_episode_steps is None else {"max_episode_steps": int(max_episode_steps)}
+        env = make_env(task, obs_mode="pixels", image_size=image_size, **cap)
     return NormalizeAction(NormalizeProprio(env, stats=stats), stats=stats)
 
 
@@ -51,17 +90,26 @@ def make_venv(
     evaluator=None,
     dictionary=None,
     max_episode_steps: int | None = None,
+    source: EnvSource | None = None,
 ):
     """``n_envs`` policy envs in a DummyVecEnv (+ VecEvoVLAReward with shaping) + VecMonitor."""
     venv = DummyVecEnv(
-        [lambda: make_policy_env(task, image_size, stats, max_episode_steps)] * n_envs
+        [lambda: make_policy_env(task, image_size, stats, max_episode_steps, source)] * n_envs
     )
     if shaping_config is not None:
         from evovla_sb3.wrappers.vec import VecEvoVLAReward
 
-        # directly on the DummyVecEnv: its pose providers read each sub-env's simulator
+        poses = None
+        if source is not None and source.pose_provider is not None:
+            poses = [source.pose_provider() for _ in range(n_envs)]
+        # directly on the DummyVecEnv: its default pose providers read each sub-env's simulator
         venv = VecEvoVLAReward(
-            venv, evaluator, dictionary, shaping_config, instruction=task_class(task).instruction
+            venv,
+            evaluator,
+            dictionary,
+            shaping_config,
+            instruction=task_class(task).instruction,
+            pose_provider=poses,
         )
     return VecMonitor(venv, info_keywords=("is_success",))
 

@@ -17,6 +17,10 @@ Phases, each timed into the report:
    TensorBoard logs in ``out/tb``.
 5. **eval**: ``eval_episodes`` held-out seeds; the final bundle in ``out/final``; the report.
 
+``source`` (an :class:`~evovla_sb3.training.envs.EnvSource`) runs phases 3-5 on other envs of
+the same spaces (``evovla deploy --finetune-steps``: a robot under its safety monitor) and
+``init_from`` starts BC from a bundle's policy weights instead of a fresh policy.
+
 ``--resume`` continues from the latest bundle in ``out/checkpoints``: model, optimizer, step
 count, shaping states, RNG states and the history continue; episodes in progress restart.
 """
@@ -232,8 +236,9 @@ def _progress(console: Console, *extra) -> Progress:
 class _Run:
     """State shared by the phases of one run (kept small: the steps are in run_training)."""
 
-    def __init__(self, config, out, console, history, prepared, stats, shaping_config):
+    def __init__(self, config, out, console, history, prepared, stats, shaping_config, source):
         self.config, self.out, self.console = config, out, console
+        self.source = source
         self.history, self.prepared, self.stats = history, prepared, stats
         self.shaping_config = shaping_config
         self.model = self.venv = self.eval_venv = None
@@ -284,6 +289,7 @@ class _Run:
                 self.prepared.evaluator,
                 self.prepared.dictionary,
                 cfg.max_episode_steps,
+                self.source,
             )
         train_shaping = shaping_of(self.venv)
         if train_shaping is not None:  # the eval shaping starts from the training weights
@@ -320,6 +326,22 @@ class _Run:
         out = {"step": int(self.model.num_timesteps), "label": label, **result.to_json()}
         out["hr_stage_map"] = self.prepared.stage_map_source
         return out
+
+
+def _check_same_policy(bundle: Bundle, config: TrainConfig) -> None:
+    """``init_from``'s policy must have the shapes ``config`` builds (its task may differ)."""
+    theirs = bundle.config
+    for key in ("backbone", "features_dim", "image_size"):
+        if getattr(theirs, key) != getattr(config, key):
+            raise TrainInputError(
+                f"init_from {bundle.path}: its policy has {key} = {getattr(theirs, key)!r}, this "
+                f"run {getattr(config, key)!r}; set {key} = {getattr(theirs, key)!r} in the config"
+            )
+    if (theirs.baseline == "evovla") != (config.baseline == "evovla"):
+        raise TrainInputError(
+            f"init_from {bundle.path}: a {theirs.baseline!r} policy cannot start a "
+            f"{config.baseline!r} run (their observation keys differ); use the same baseline"
+        )
 
 
 def _build_model(config: TrainConfig, venv, out: Path):
@@ -412,8 +434,13 @@ def run_training(
     cache: str | Path | None = None,
     resume: bool = False,
     console: Console | None = None,
+    source=None,
+    init_from: str | Path | None = None,
 ) -> dict:
     """Run ``evovla train``; returns the report (also written to ``out/report.json``).
+
+    ``source`` replaces the simulator envs (see the module docstring); ``init_from`` is a
+    bundle whose policy weights the new policy starts from (same backbone and sizes).
 
     Raises (before any work): ConfigError, TrainInputError, BundleError, DemosError.
     """
@@ -422,6 +449,10 @@ def run_training(
     console = console or Console(stderr=True)
     out, cache = Path(out), cache_root(cache)
     bundle = validate_run(config, out, resume)
+    init_bundle = None
+    if init_from is not None and bundle is None:
+        init_bundle = load_bundle(init_from)  # BundleError: not a bundle
+        _check_same_policy(init_bundle, config)
     out.mkdir(parents=True, exist_ok=True)
     clean_partial(out / "checkpoints")
     if bundle is not None:
@@ -445,7 +476,7 @@ def run_training(
         stats = load_task_stats(config.task)
         shaping_config = shaping_config_for(config)
         prepared = prepare(config, cache, console, history["phases"])
-    run = _Run(config, out, console, history, prepared, stats, shaping_config)
+    run = _Run(config, out, console, history, prepared, stats, shaping_config, source)
     phases = history["phases"]
     run.venv = make_venv(
         config.task,
@@ -456,6 +487,7 @@ def run_training(
         prepared.evaluator,
         prepared.dictionary,
         config.max_episode_steps,
+        source,
     )
     try:
         if bundle is not None:
@@ -466,6 +498,10 @@ def run_training(
             run.venv.seed(config.seed + TRAIN_SEED_OFFSET + run.model.num_timesteps)
         else:
             run.model = _build_model(config, run.venv, out)
+            if init_bundle is not None:
+                start = init_bundle.load_model(device=config.device)
+                run.model.policy.load_state_dict(start.policy.state_dict())
+                history["init_from"] = str(init_bundle.path)
             run.venv.seed(config.seed + TRAIN_SEED_OFFSET)
             t0 = time.perf_counter()
             if config.baseline != "ppo" and config.bc_epochs > 0:

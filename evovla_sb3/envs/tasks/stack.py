@@ -1,5 +1,8 @@
 """Stack: put cube B on cube A, then cube C on cube B (18 ground-truth stages, cap 400 steps).
 
+``StackReversed`` (``stack_reversed``) is the unseen variant of ``evovla deploy``'s fine-tuning
+protocol: the same scene, the tower built the other way (B on C, then A on B).
+
 Three 29 mm cubes start on a row across the table; each slides along the line (0.08, 0.06) m by
 ``u ~ U[-1, 1]`` (the DISCOVERSE randomization), rejecting cubes closer than 30 mm. The expert runs
 the nine-state pick-and-place primitive twice (9 states per moved cube). Success: cube A upright
@@ -31,6 +34,8 @@ class StackEnv(DiscoverseEnv):
     instruction = "Stack the cubes: put the green cube on the red cube, then the blue cube on top."
     max_episode_steps = 400
     object_names = ("cube_a", "cube_b", "cube_c")
+    #: the tower from the bottom up: the base stays, the others go on top in this order
+    tower = ("cube_a", "cube_b", "cube_c")
 
     def scene(self) -> SceneSpec:
         h = CUBE / 2
@@ -56,9 +61,10 @@ class StackEnv(DiscoverseEnv):
         def on(base):
             return lambda ph: ph.pos(base) + (0.0, 0.0, CUBE)
 
+        base, middle, top = self.tower
         return [
-            PickPlace("cube_b", CUBE, on("cube_a")),
-            PickPlace("cube_c", CUBE, on("cube_b"), final=True),
+            PickPlace(middle, CUBE, on(base)),
+            PickPlace(top, CUBE, on(middle), final=True),
         ]
 
     def ground_truth_stages(self):
@@ -69,11 +75,20 @@ class StackEnv(DiscoverseEnv):
 
     def task_success(self) -> bool:
         ph = self.physics
-        a = ph.pos("cube_a")
+        base, middle, top = self.tower
+        a = ph.pos(base)
         if abs(a[2] - CUBE / 2) > Z_TOL:
             return False
-        for level, name in ((2, "cube_c"), (1, "cube_b")):  # the top cube fails first, cheaply
+        for level, name in ((2, top), (1, middle)):  # the top cube fails first, cheaply
             p = ph.pos(name)
             if abs(p[2] - a[2] - level * CUBE) > Z_TOL or np.hypot(*(p[:2] - a[:2])) > XY_TOL:
                 return False
         return all(ph.upright(n) for n in self.object_names)
+
+
+class StackReversedEnv(StackEnv):
+    """Stack in the other order (``EvoVLA/StackReversed-v0``): green on blue, then red on top."""
+
+    task_name = "stack_reversed"
+    instruction = "Stack the cubes: put the green cube on the blue cube, then the red cube on top."
+    tower = ("cube_c", "cube_b", "cube_a")

@@ -1,0 +1,331 @@
+"""``evovla deploy``: run a checkpoint on a robot under the safety monitor, and the unseen-task
+protocol (demos -> dictionary -> evaluator -> BC -> PPO on the robot).
+
+:func:`deploy_checkpoint` builds one :class:`~evovla_sb3.deploy.env.RobotEnv` around the robot
+(safety monitor, AprilTag watchdog, recorder, intervention log), puts the checkpoint's training
+stack on it (normalization, shaping with POE reading the tags, the policy) and runs seeded
+episodes: SR with its 95% interval, HR where the robot knows ground truth, per-stage progress,
+the stop reasons, the intervention counts and the videos.
+
+:func:`finetune_on_robot` is the paper's protocol for a task the checkpoint has not seen: the
+"before" deployment, then ``evovla train``'s pipeline with the robot as its env source
+(demonstrations of the new task, offline stage discovery, evaluator calibration, BC starting
+from the checkpoint's weights, PPO through the monitor), then the "after" figures. In simulation
+the demonstrations come from the scripted expert; on a real robot pass teleoperated ones
+(``demos_dir``, a folder in our Minari layout, see docs/data.md).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from rich.console import Console
+
+from evovla_sb3.deploy.safety import SafetyLimits, SafetyMonitor
+from evovla_sb3.envs import env_id
+from evovla_sb3.errors import EvoVLAError
+from evovla_sb3.evaluation.checkpoint import EVAL_SEED_OFFSET
+
+__all__ = ["DeployError", "DeploySettings", "deploy_checkpoint", "finetune_on_robot", "make_robot"]
+
+
+class DeployError(EvoVLAError, ValueError):
+    """A deployment request that cannot run (unknown robot, tags on a robot without them...)."""
+
+
+@dataclass
+class DeploySettings:
+    """How to deploy.
+
+    Attributes:
+        robot: ``sim`` (our simulator) or ``module:Class`` of your :class:`Robot` subclass,
+            built as ``Class(task=, image_size=, tag_scene=, seed=)``.
+        episodes: episodes to run, int >= 1.
+        seed: first episode's seed offset; episode ``i`` resets with ``EVAL_SEED_OFFSET + seed
+            + i`` (held out from demos and training, the same seeds as ``evovla train``'s
+            final evaluation).
+        record: folder for videos (``episode_<k>_{third_person,wrist}.mp4``), or None.
+        log: the intervention log (JSON lines); None: ``record/interventions.jsonl`` when
+            recording, else no file (the counts are still reported).
+        tags: give POE its object poses from AprilTags on a tag camera (``sim`` adds them to the
+            scene) and watch for lost tags; False reads the simulator's poses.
+        occlude_tags_at: in simulation, block the tag camera from this step of every episode
+            (exercises the watchdog), or None.
+        limits: the safety limits.
+        video_size: recorded frame size, px (16-aligned).
+    """
+
+    robot: str = "sim"
+    episodes: int = 10
+    seed: int = 0
+    record: Path | None = None
+    log: Path | None = None
+    tags: bool = True
+    occlude_tags_at: int | None = None
+    limits: SafetyLimits = field(default_factory=SafetyLimits)
+    video_size: tuple[int, int] = (256, 256)
+
+    def __post_init__(self) -> None:
+        if self.episodes < 1:
+            raise DeployError(f"episodes={self.episodes}: must be >= 1")
+        if self.occlude_tags_at is not None and (self.occlude_tags_at < 0 or not self.tags):
+            raise DeployError(
+                f"occlude_tags_at={self.occlude_tags_at} needs tags=True and a step >= 0"
+            )
+        if self.log is None and self.record is not None:
+            self.log = Path(self.record) / "interventions.jsonl"
+
+
+def robot_class(spec: str) -> type:
+    """The :class:`Robot` class named by ``spec``: ``sim`` or an import path ``module:Class``."""
+    from evovla_sb3.deploy.robot import Robot, SimRobot
+
+    if spec == "sim":
+        return SimRobot
+    module, _, name = spec.partition(":")
+    try:
+        cls = getattr(importlib.import_module(module), name)
+    except (ImportError, AttributeError, ValueError) as err:
+        raise DeployError(
+            f"--robot {spec!r}: not 'sim' and not an importable 'module:Class' ({err}); write a "
+            "Robot subclass (evovla_sb3.deploy.robot) and pass its import path"
+        ) from None
+    if not (isinstance(cls, type) and issubclass(cls, Robot)):
+        raise DeployError(f"--robot {spec!r} is not a subclass of evovla_sb3.deploy.robot.Robot")
+    return cls
+
+
+def make_robot(spec: str, task: str, image_size: int, tag_scene=None, seed: int = 0):
+    """The robot named by ``spec`` (see :func:`robot_class`), built for ``task``."""
+    return robot_class(spec)(task=task, image_size=image_size, tag_scene=tag_scene, seed=seed)
+
+
+def finetune_config(bundle, task: str, steps: int, episodes: int, base=None, demos_dir=None):
+    """The fine-tuning run's validated TrainConfig: ``base``'s fields (None: the defaults) with
+    what the protocol fixes: the task, ``steps`` PPO steps, one env (one robot), the bundle's
+    baseline and policy sizes (BC starts from its weights), ``episodes`` final episodes."""
+    from evovla_sb3.training.config import TrainConfig, config_from_dict
+
+    theirs = bundle.config
+    data = dataclasses.asdict(base or TrainConfig())
+    data.update(
+        task=task,
+        total_steps=int(steps),
+        n_envs=1,
+        baseline=theirs.baseline,
+        backbone=theirs.backbone,
+        features_dim=theirs.features_dim,
+        image_size=theirs.image_size,
+        eval_episodes=int(episodes),
+    )
+    if demos_dir is not None:
+        data["demos_dir"] = str(demos_dir)
+    return config_from_dict(data, "the fine-tuning config + evovla deploy")
+
+
+class _RobotSource:
+    """The robot envs of one deployment: an EnvSource factory that keeps what they report."""
+
+    def __init__(self, settings: DeploySettings, task: str, image_size: int, record: bool):
+        from evovla_sb3.deploy.env import InterventionLog
+
+        self.settings, self.task, self.image_size = settings, task, image_size
+        self.record = record and settings.record is not None
+        self.log = InterventionLog(settings.log) if settings.log is not None else None
+        self.envs = []
+        self._providers = []
+        self._served = 0
+
+    def make_env(self, max_episode_steps):
+        from evovla_sb3.deploy.env import RobotEnv
+        from evovla_sb3.deploy.provider import AprilTagPoseProvider
+        from evovla_sb3.deploy.sim_tags import TagScene
+        from evovla_sb3.deploy.tags import AprilTagPoseEstimator
+        from evovla_sb3.envs import TASKS
+        from evovla_sb3.evaluation.video import EpisodeRecorder
+
+        s = self.settings
+        scene = TagScene() if s.tags and s.robot == "sim" else None
+        robot = make_robot(s.robot, self.task, self.image_size, scene, seed=s.seed)
+        provider = None
+        if s.tags:
+            config = getattr(robot, "tag_config", None) or (scene.config() if scene else None)
+            if config is None:
+                raise DeployError(
+                    f"--robot {s.robot}: tags are on but the robot has no tag_config (a "
+                    "TagConfig: camera intrinsics, extrinsics, tags); set it or pass --no-tags"
+                )
+            provider = AprilTagPoseProvider.for_robot_env(AprilTagPoseEstimator(config))
+            self._providers.append(provider)
+        recorder = None
+        if self.record:
+            recorder = EpisodeRecorder(Path(s.record) / "videos", size=s.video_size)
+        on_step = None
+        if s.occlude_tags_at is not None:
+            at = s.occlude_tags_at
+
+            def on_step(env, step):
+                env.robot.occlude_tags(step >= at)
+
+        env = RobotEnv(
+            robot,
+            SafetyMonitor(s.limits),
+            tags=provider,
+            max_episode_steps=max_episode_steps or TASKS[self.task][2],
+            recorder=recorder,
+            log=self.log,
+            on_step=on_step,
+        )
+        self.envs.append(env)
+        return env
+
+    def pose_provider(self):
+        # make_venv makes its envs, then asks for one provider per env, in the same order: the
+        # k-th request gets the k-th env's provider (one detection per frame serves both)
+        provider = self._providers[self._served]
+        self._served += 1
+        return provider
+
+    def env_source(self):
+        from evovla_sb3.training.envs import EnvSource
+
+        return EnvSource(self.make_env, self.pose_provider if self.settings.tags else None)
+
+    def summary(self) -> dict:
+        stops = [reason for env in self.envs for reason in env.stops]
+        kinds = {}
+        for reason in stops:
+            kind = reason.split(":")[0]
+            kinds[kind] = kinds.get(kind, 0) + 1
+        return {
+            "robot": self.settings.robot,
+            "tags": self.settings.tags,
+            "stops": stops,
+            "stop_counts": kinds,
+            "interventions": dict(self.log.counts) if self.log is not None else {},
+            "intervention_log": str(self.log.path) if self.log is not None else None,
+            "videos": [v for env in self.envs for v in env.videos],
+            "tag_detections": sum(p.detections for p in self._providers),
+            "tag_lost_requests": sum(p.lost for p in self._providers),
+        }
+
+
+def deploy_checkpoint(
+    checkpoint: str | Path,
+    task: str,
+    settings: DeploySettings,
+    console: Console | None = None,
+    record: bool = True,
+) -> dict:
+    """Run ``checkpoint`` (a bundle) on ``settings.robot`` for ``task``; returns the report."""
+    from evovla_sb3.evaluation.checkpoint import evaluate_bundle
+    from evovla_sb3.training.bundle import load_bundle
+    from evovla_sb3.training.pipeline import _progress
+
+    console = console or Console(stderr=True)
+    bundle = load_bundle(checkpoint)
+    env_id(task)  # UnknownTaskError names the tasks; any task: the bundle's or an unseen one
+    source = _RobotSource(settings, task, bundle.config.image_size, record)
+    t0 = time.perf_counter()
+    with _progress(console) as progress:
+        bar = progress.add_task(f"deploy {task} ({settings.robot})", total=settings.episodes)
+        out, _ = evaluate_bundle(
+            checkpoint,
+            task,
+            settings.episodes,
+            EVAL_SEED_OFFSET + settings.seed,
+            on_episode=lambda res: progress.update(bar, advance=1),
+            source=source.env_source(),
+            other_task=True,
+        )
+    out.pop("sample_efficiency", None)
+    return {
+        **out,
+        "checkpoint_task": bundle.task,
+        **source.summary(),
+        "wall_s": round(time.perf_counter() - t0, 1),
+    }
+
+
+def finetune_on_robot(
+    checkpoint: str | Path,
+    task: str,
+    steps: int,
+    out: str | Path,
+    settings: DeploySettings,
+    config=None,
+    cache: str | Path | None = None,
+    console: Console | None = None,
+) -> dict:
+    """The unseen-task protocol on the robot; returns ``{"before", "after", "training"}``.
+
+    Args:
+        checkpoint: the bundle to start from (trained on another task, or the same).
+        task: the task to learn on the robot.
+        steps: PPO steps on the robot, int >= 1.
+        out: the fine-tuning run's folder (``evovla train``'s layout: bundles, report, plots).
+        settings: the deployment settings (the same for both evaluations and the training).
+        config: the training's TrainConfig from :func:`finetune_config` (None: built from the
+            defaults there).
+        cache: the cache for the new task's demos, dictionary and evaluator.
+    """
+    from evovla_sb3.training.bundle import load_bundle
+    from evovla_sb3.training.pipeline import run_training
+
+    if steps < 1:
+        raise DeployError(f"finetune steps={steps}: must be >= 1")
+    console = console or Console(stderr=True)
+    bundle = load_bundle(checkpoint)
+    env_id(task)
+    theirs = bundle.config
+    config = config or finetune_config(bundle, task, steps, settings.episodes)
+    console.print(f"[bold]before[/]: {checkpoint} (trained on {bundle.task}) on {task}")
+    before = deploy_checkpoint(checkpoint, task, settings, console, record=False)
+    console.print(f"before: SR {before['success_rate']:.0%}; fine-tuning {steps} steps")
+    source = _RobotSource(settings, task, theirs.image_size, record=False)
+    t0 = time.perf_counter()
+    report = run_training(
+        config, out, cache, console=console, source=source.env_source(), init_from=checkpoint
+    )
+    training = {
+        "wall_s": round(time.perf_counter() - t0, 1),
+        "report": str(Path(out) / "report.json"),
+        "phases_s": report.get("phases"),
+        "demos": config.demos_dir or f"{config.demos} scripted-expert demos (simulation)",
+        **source.summary(),
+    }
+    after = report["final"]
+    if settings.record is not None:  # the fine-tuned policy on video (the same seeds)
+        after = deploy_checkpoint(Path(out) / "final", task, settings, console)
+    figure = write_stage_figure(before, after, Path(out) / "finetune_stages.png", task)
+    return {"task": task, "checkpoint": str(checkpoint), "steps": int(steps), "before": before,
+            "after": after, "training": training, "figure": str(figure)}  # fmt: skip
+
+
+def write_stage_figure(before: dict, after: dict, path: Path, task: str) -> Path:
+    """Bar chart of the fraction of episodes past each ground-truth stage, before and after."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, ax = plt.subplots(figsize=(8, 3.2))
+    for shift, label, result in ((-0.2, "before", before), (0.2, "after", after)):
+        progress = result["stage_progress"]
+        sr = result["success_rate"]
+        ax.bar(np.arange(len(progress)) + shift, progress, 0.4, label=f"{label} (SR {sr:.0%})")
+    ax.set_xlabel("ground-truth stage")
+    ax.set_ylabel("episodes past it")
+    ax.set_ylim(0, 1)
+    ax.set_title(f"{task}: fine-tuning on the robot")
+    ax.legend()
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path

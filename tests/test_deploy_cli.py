@@ -1,0 +1,123 @@
+"""`evovla deploy --robot sim` on a tiny trained bundle: SR, videos, the intervention log, the tag
+watchdog, the unseen-task fine-tuning protocol (Stack -> StackReversed), and input errors."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from conftest import TINY_TRAIN
+from typer.testing import CliRunner
+
+from evovla_sb3.cli import app
+
+runner = CliRunner()
+
+
+def _json_line(result) -> dict:
+    lines = [line for line in result.stdout.splitlines() if line.strip()]
+    return json.loads(lines[-1])
+
+
+@pytest.fixture(scope="module")
+def tiny_bundle(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("deploy")
+    config = tmp / "tiny.json"
+    config.write_text(json.dumps(TINY_TRAIN))
+    args = ["train", "--config", str(config), "--out", str(tmp / "run"), "--cache"]
+    result = runner.invoke(app, [*args, str(tmp / "cache")])
+    assert result.exit_code == 0, result.output
+    return tmp, config, tmp / "run" / "final"
+
+
+def test_deploy_reports_sr_and_records_videos_and_interventions(tiny_bundle):
+    tmp, _, bundle = tiny_bundle
+    record = tmp / "record"
+    args = ["deploy", "--checkpoint", str(bundle), "--task", "stack", "--episodes", "2"]
+    result = runner.invoke(app, [*args, "--record", str(record), "--json"])
+    assert result.exit_code == 0, result.output
+    out = _json_line(result)
+    assert out["episodes"] == 2 and 0.0 <= out["success_rate"] <= 1.0
+    assert out["num_stages"] == 18 and len(out["stage_progress"]) == 18
+    assert out["robot"] == "sim" and out["tags"] is True
+    assert out["tag_detections"] > 0  # POE and the watchdog read the tag camera
+    videos = sorted(Path(v).name for v in out["videos"])
+    assert videos == [f"episode_{k:03d}_{c}.mp4" for k in (0, 1) for c in ("third_person", "wrist")]
+    assert all((record / "videos" / v).stat().st_size > 1000 for v in videos)
+    log = record / "interventions.jsonl"
+    entries = [json.loads(line) for line in log.read_text().splitlines()] if log.exists() else []
+    counts = {}
+    for entry in entries:
+        counts[entry["kind"]] = counts.get(entry["kind"], 0) + 1
+        assert entry["episode"] in (0, 1) and entry["reason"]
+    assert counts == out["interventions"]
+
+
+def test_occluded_tags_stop_every_episode_safely(tiny_bundle):
+    tmp, _, bundle = tiny_bundle
+    safety = tmp / "safety.toml"
+    safety.write_text("max_lost_tag_steps = 10\n")  # the tiny run's episodes are 40 steps
+    args = ["deploy", "--checkpoint", str(bundle), "--task", "stack", "--episodes", "2"]
+    result = runner.invoke(
+        app, [*args, "--occlude-tags-at", "5", "--safety", str(safety), "--json"]
+    )
+    assert result.exit_code == 0, result.output
+    out = _json_line(result)
+    assert out["stop_counts"] == {"stop_lost_tags": 2}
+    assert out["episode_lengths"] == [15, 15]  # lost from step 5 on, stopped on the 10th
+    assert out["success_rate"] == 0.0
+
+
+def test_unseen_task_protocol_reports_before_and_after(tiny_bundle):
+    tmp, config, bundle = tiny_bundle
+    out_dir = tmp / "finetune"
+    args = ["deploy", "--checkpoint", str(bundle), "--task", "stack_reversed"]
+    args += ["--episodes", "1", "--finetune-steps", "32", "--config", str(config)]
+    result = runner.invoke(
+        app, [*args, "--out", str(out_dir), "--cache", str(tmp / "cache"), "--json"]
+    )
+    assert result.exit_code == 0, result.output
+    out = _json_line(result)
+    assert out["task"] == "stack_reversed" and out["steps"] == 32
+    assert out["before"]["checkpoint_task"] == "stack"
+    assert out["before"]["episodes"] == out["after"]["episodes"] == 1
+    report = json.loads((out_dir / "report.json").read_text())
+    assert report["task"] == "stack_reversed" and report["steps"] >= 32
+    assert report["config"]["n_envs"] == 1  # one robot
+    assert (out_dir / "final").is_dir()
+    assert Path(out["figure"]).stat().st_size > 1000  # before/after stage progress
+    # the new task got its own dictionary and evaluator, from its own demos
+    assert list((tmp / "cache" / "stack_reversed").glob("*.dictionary.json"))
+    assert list((tmp / "cache" / "stack_reversed").glob("*.pt"))
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--robot", "no_such_module:Arm"], "importable"),
+        (["--robot", "evovla_sb3.deploy.safety:SafetyMonitor"], "not a subclass"),
+        (["--no-tags", "--occlude-tags-at", "3"], "needs tags"),
+        (["--safety", "{tmp}/safety_bad.toml"], "unknown key 'workspace'"),
+        (["--safety", "{tmp}/safety_range.toml"], "max_step_translation"),
+        (["--safety", "{tmp}/missing.toml"], "does not exist"),
+    ],
+)
+def test_bad_input_exits_2(tiny_bundle, extra, message):
+    tmp, _, bundle = tiny_bundle
+    (tmp / "safety_bad.toml").write_text("workspace = [0, 0, 0]\n")
+    (tmp / "safety_range.toml").write_text("max_step_translation = -1.0\n")
+    extra = [e.format(tmp=tmp) for e in extra]
+    args = ["deploy", "--checkpoint", str(bundle), "--task", "stack", *extra]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 2, result.output
+    assert message in result.output
+
+
+def test_not_a_bundle_and_an_occupied_out_exit_2(tiny_bundle, tmp_path):
+    tmp, _, bundle = tiny_bundle
+    result = runner.invoke(app, ["deploy", "--checkpoint", str(tmp_path), "--task", "stack"])
+    assert result.exit_code == 2, result.output
+    args = ["deploy", "--checkpoint", str(bundle), "--task", "stack", "--finetune-steps", "8"]
+    result = runner.invoke(app, [*args, "--out", str(tmp / "run")])  # holds the training run
+    assert result.exit_code == 2 and "--resume" in result.output, result.output
