@@ -121,3 +121,14 @@ def test_not_a_bundle_and_an_occupied_out_exit_2(tiny_bundle, tmp_path):
     args = ["deploy", "--checkpoint", str(bundle), "--task", "stack", "--finetune-steps", "8"]
     result = runner.invoke(app, [*args, "--out", str(tmp / "run")])  # holds the training run
     assert result.exit_code == 2 and "--resume" in result.output, result.output
+
+
+def test_init_from_a_policy_of_another_shape_is_refused_before_any_work(tiny_bundle, tmp_path):
+    from evovla_sb3.training.config import config_from_dict
+    from evovla_sb3.training.pipeline import TrainInputError, run_training
+
+    tmp, _, bundle = tiny_bundle
+    config = config_from_dict({**TINY_TRAIN, "features_dim": 64}, "test")
+    with pytest.raises(TrainInputError, match="features_dim = 32"):
+        run_training(config, tmp_path / "run", tmp / "cache", init_from=bundle)
+    assert not (tmp_path / "run").exists()
