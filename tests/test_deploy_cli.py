@@ -87,9 +87,14 @@ def test_unseen_task_protocol_reports_before_and_after(tiny_bundle):
     assert report["config"]["n_envs"] == 1  # one robot
     assert (out_dir / "final").is_dir()
     assert Path(out["figure"]).stat().st_size > 1000  # before/after stage progress
-    # the new task got its own dictionary and evaluator, from its own demos
-    assert list((tmp / "cache" / "stack_reversed").glob("*.dictionary.json"))
-    assert list((tmp / "cache" / "stack_reversed").glob("*.pt"))
+    # the new task got its own dictionary and evaluator, from its own demos, rendered in the
+    # robot's scene (its tags on the cubes)
+    folder = tmp / "cache" / "stack_reversed"
+    assert list(folder.glob("*.dictionary.json")) and list(folder.glob("*.pt"))
+    from evovla_sb3.data.demos import read_manifest
+
+    (demos,) = [p for p in folder.iterdir() if p.is_dir()]
+    assert read_manifest(demos).scene.startswith("TagScene(")
 
 
 @pytest.mark.parametrize(
@@ -132,3 +137,13 @@ def test_init_from_a_policy_of_another_shape_is_refused_before_any_work(tiny_bun
     with pytest.raises(TrainInputError, match="features_dim = 32"):
         run_training(config, tmp_path / "run", tmp / "cache", init_from=bundle)
     assert not (tmp_path / "run").exists()
+
+
+def test_without_tags_poe_reads_the_simulator(tiny_bundle):
+    _, _, bundle = tiny_bundle
+    args = ["deploy", "--checkpoint", str(bundle), "--task", "stack", "--episodes", "1"]
+    result = runner.invoke(app, [*args, "--no-tags", "--json"])
+    assert result.exit_code == 0, result.output
+    out = _json_line(result)
+    assert out["tags"] is False and out["tag_detections"] == 0 and out["episodes"] == 1
+    assert out["intervention_log"] is None and "stop_lost_tags" not in out["stop_counts"]

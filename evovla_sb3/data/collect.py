@@ -212,6 +212,7 @@ def collect_demos(
     pacing: str = "fixed",
     image_size: int = 128,
     console: Console | None = None,
+    scene_edits: tuple = (),
 ) -> Manifest:
     """Collect ``episodes`` scripted-expert demonstrations of ``task`` into ``out``.
 
@@ -223,6 +224,8 @@ def collect_demos(
         pacing: ``"fixed"`` (the regular expert) or ``"random"`` (per-state speed and dwell).
         image_size: side of both camera images (px).
         console: where the progress bar goes (stderr by default).
+        scene_edits: ``scene_edits`` of the env (e.g. the simulated robot's AprilTags, so the
+            demonstrations look like its cameras); recorded in the manifest by their repr.
 
     Raises:
         DemosError: ``out`` holds a different collection.
@@ -234,7 +237,14 @@ def collect_demos(
         raise DemosError(f"episodes={episodes} must be at least 1")
     root = Path(out)
     request = Manifest(
-        task, episodes, seed, pacing, image_size, dataset_id(task, pacing), envs_fingerprint()
+        task,
+        episodes,
+        seed,
+        pacing,
+        image_size,
+        dataset_id(task, pacing),
+        envs_fingerprint(),
+        scene="; ".join(repr(edit) for edit in scene_edits),
     )
     existing = Manifest.read(root) if root.exists() else None
     if existing is not None and existing.request() != request.request():
@@ -260,7 +270,7 @@ def collect_demos(
     root.mkdir(parents=True, exist_ok=True)
     request.write(root)
     done = _committed(root)
-    env = make_env(task, obs_mode="both", image_size=image_size)
+    env = make_env(task, obs_mode="both", image_size=image_size, scene_edits=list(scene_edits))
     expert = ScriptedExpert(
         env, pacing=Pacing() if pacing == "random" else None, rng=np.random.default_rng(seed)
     )

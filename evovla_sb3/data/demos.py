@@ -53,6 +53,8 @@ class Manifest:
     dataset_id: str
     #: fingerprint of the simulator code that produced the episodes (:func:`envs_fingerprint`)
     envs_version: str = ""
+    #: the scene edits the episodes were rendered with (e.g. a robot's AprilTags), as written
+    scene: str = ""
     complete: bool = False
 
     def request(self) -> dict:

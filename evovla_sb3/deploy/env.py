@@ -40,24 +40,28 @@ __all__ = ["InterventionLog", "RobotEnv"]
 
 
 class InterventionLog:
-    """Appends every clip and stop of a deployment to ``path`` as JSON lines, with its episode.
+    """Counts every clip and stop of a deployment by kind and appends them to ``path`` as JSON
+    lines, with their episode.
 
     Args:
-        path: the ``.jsonl`` file (its folder is created; an existing file is appended to).
+        path: the ``.jsonl`` file (its folder is created; an existing file is appended to), or
+            None to count only.
     """
 
-    def __init__(self, path: str | Path) -> None:
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+    def __init__(self, path: str | Path | None) -> None:
+        self.path = None if path is None else Path(path)
+        if self.path is not None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
         self.counts: dict[str, int] = {}
 
     def write(self, episode: int, entries) -> None:
-        if not entries:
+        for entry in entries:
+            self.counts[entry.kind] = self.counts.get(entry.kind, 0) + 1
+        if not entries or self.path is None:
             return
         with self.path.open("a") as f:
             for entry in entries:
                 f.write(json.dumps({"episode": episode, **entry.to_json()}) + "\n")
-                self.counts[entry.kind] = self.counts.get(entry.kind, 0) + 1
 
 
 class RobotEnv(gym.Env):

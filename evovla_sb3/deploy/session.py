@@ -135,7 +135,7 @@ class _RobotSource:
 
         self.settings, self.task, self.image_size = settings, task, image_size
         self.record = record and settings.record is not None
-        self.log = InterventionLog(settings.log) if settings.log is not None else None
+        self.log = InterventionLog(settings.log)  # counts always; a file when settings.log
         self.envs = []
         self._providers = []
         self._served = 0
@@ -143,15 +143,17 @@ class _RobotSource:
     def make_env(self, max_episode_steps):
         from evovla_sb3.deploy.env import RobotEnv
         from evovla_sb3.deploy.provider import AprilTagPoseProvider
+        from evovla_sb3.deploy.robot import SimRobot
         from evovla_sb3.deploy.sim_tags import TagScene
         from evovla_sb3.deploy.tags import AprilTagPoseEstimator
         from evovla_sb3.envs import TASKS
         from evovla_sb3.evaluation.video import EpisodeRecorder
+        from evovla_sb3.wrappers.providers import DiscoversePoseProvider
 
         s = self.settings
         scene = TagScene() if s.tags and s.robot == "sim" else None
         robot = make_robot(s.robot, self.task, self.image_size, scene, seed=s.seed)
-        provider = None
+        tags = None
         if s.tags:
             config = getattr(robot, "tag_config", None) or (scene.config() if scene else None)
             if config is None:
@@ -159,8 +161,15 @@ class _RobotSource:
                     f"--robot {s.robot}: tags are on but the robot has no tag_config (a "
                     "TagConfig: camera intrinsics, extrinsics, tags); set it or pass --no-tags"
                 )
-            provider = AprilTagPoseProvider.for_robot_env(AprilTagPoseEstimator(config))
-            self._providers.append(provider)
+            tags = AprilTagPoseProvider.for_robot_env(AprilTagPoseEstimator(config))
+            self._providers.append(tags)
+        elif isinstance(robot, SimRobot):  # POE reads the simulator's true poses
+            self._providers.append(DiscoversePoseProvider(robot.env))
+        else:
+            raise DeployError(
+                f"--robot {s.robot} with --no-tags: POE needs object poses and only the "
+                "simulator knows them without tags; give the robot a tag_config and use --tags"
+            )
         recorder = None
         if self.record:
             recorder = EpisodeRecorder(Path(s.record) / "videos", size=s.video_size)
@@ -174,7 +183,7 @@ class _RobotSource:
         env = RobotEnv(
             robot,
             SafetyMonitor(s.limits),
-            tags=provider,
+            tags=tags,
             max_episode_steps=max_episode_steps or TASKS[self.task][2],
             recorder=recorder,
             log=self.log,
@@ -191,9 +200,12 @@ class _RobotSource:
         return provider
 
     def env_source(self):
+        from evovla_sb3.deploy.sim_tags import TagScene
         from evovla_sb3.training.envs import EnvSource
 
-        return EnvSource(self.make_env, self.pose_provider if self.settings.tags else None)
+        # the simulated robot's demonstrations are rendered in its scene (tags on the cubes)
+        edits = (TagScene(),) if self.settings.tags and self.settings.robot == "sim" else ()
+        return EnvSource(self.make_env, self.pose_provider, edits)
 
     def summary(self) -> dict:
         stops = [reason for env in self.envs for reason in env.stops]
@@ -206,11 +218,11 @@ class _RobotSource:
             "tags": self.settings.tags,
             "stops": stops,
             "stop_counts": kinds,
-            "interventions": dict(self.log.counts) if self.log is not None else {},
-            "intervention_log": str(self.log.path) if self.log is not None else None,
+            "interventions": dict(self.log.counts),
+            "intervention_log": str(self.log.path) if self.log.path is not None else None,
             "videos": [v for env in self.envs for v in env.videos],
-            "tag_detections": sum(p.detections for p in self._providers),
-            "tag_lost_requests": sum(p.lost for p in self._providers),
+            "tag_detections": sum(getattr(p, "detections", 0) for p in self._providers),
+            "tag_lost_requests": sum(getattr(p, "lost", 0) for p in self._providers),
         }
 
 

@@ -214,14 +214,17 @@ def near_miss_frames(
     image_size: int,
     size: int,
     on_episode: Callable[[], None] | None = None,
+    scene_edits: tuple = (),
 ) -> FrameSet:
     """Hard-negative frames from ``episodes`` episodes of each near-miss policy.
 
     Episode ``e`` of kind ``j`` uses seed ``NEAR_MISS_SEED_OFFSET + 1000 * seed + 3 * e + j``;
-    frames are rendered at ``image_size`` (the demonstrations' size) and resized to ``size``.
+    frames are rendered at ``image_size`` (the demonstrations' size) and resized to ``size``,
+    in a scene with the demonstrations' ``scene_edits`` (positives and negatives must differ
+    in what happens, never in how the scene looks).
     """
     parts = []
-    env = make_env(task, obs_mode="state", image_size=image_size)
+    env = make_env(task, obs_mode="state", image_size=image_size, scene_edits=list(scene_edits))
     try:
         for e in range(episodes):
             for j, policy_cls in enumerate(NEAR_MISS_POLICIES.values()):
@@ -480,6 +483,7 @@ def calibrate(
     config: CalibrationConfig | None = None,
     image_size: int = 128,
     progress=None,
+    scene_edits: tuple = (),
 ) -> tuple[CompactEvaluator, dict]:
     """Train a compact evaluator for ``task`` and ``dictionary`` from training-view ``demos``.
 
@@ -490,6 +494,7 @@ def calibrate(
         config: hyper-parameters; defaults if ``None``.
         image_size: side of the demonstrations' images (near misses are rendered at it).
         progress: optional ``rich.progress.Progress`` to report to (stderr).
+        scene_edits: the demonstrations' scene edits (near misses are rendered with them).
 
     Returns the evaluator and a report: held-out figures, split, counts, loss history, seconds.
     """
@@ -515,6 +520,7 @@ def calibrate(
             image_size,
             size,
             (lambda: progress.advance(task_id)) if progress else None,
+            scene_edits,
         )
         timing["near_miss"] = round(time.perf_counter() - t0, 1)
     nm_held = split_groups(nm.group, config.holdout, config.seed + 1)

@@ -46,10 +46,14 @@ class EnvSource:
             (``image``, ``wrist_image``, raw ``proprio``) and its 7-D action space, in env units.
         pose_provider: ``() -> PoseProvider`` (one per env) for POE, or None for the default
             (which reads our simulator).
+        scene_edits: ``scene_edits`` that make our simulator look like these envs' cameras
+            (the simulated robot's AprilTags): the demonstrations and near misses of
+            ``evovla train``'s preparation are rendered with them.
     """
 
     make_env: Callable[[int | None], gym.Env]
     pose_provider: Callable[[], object] | None = None
+    scene_edits: tuple = ()
 
 
 def make_policy_env(

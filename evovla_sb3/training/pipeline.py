@@ -135,15 +135,22 @@ def validate_run(config: TrainConfig, out: Path, resume: bool) -> Bundle | None:
 
 
 # ------------------------------------------------------------------------------ prepare
-def _demo_key(config: TrainConfig) -> str:
+def _demo_key(config: TrainConfig, scene_edits: tuple = ()) -> str:
     if config.demos_dir is not None:
         digest = hashlib.sha1(str(Path(config.demos_dir).resolve()).encode()).hexdigest()[:10]
         return f"custom-{digest}"
-    return f"demos-n{config.demos}-s{config.seed}-px{config.image_size}"
+    key = f"demos-n{config.demos}-s{config.seed}-px{config.image_size}"
+    if scene_edits:
+        scene = "; ".join(repr(edit) for edit in scene_edits)
+        key += f"-scene{hashlib.sha1(scene.encode()).hexdigest()[:8]}"
+    return key
 
 
-def prepare(config: TrainConfig, cache: Path, console: Console, phases: dict) -> Prepared:
-    """Demos, dictionary, evaluator and HR stage map for ``config``, from the cache or made."""
+def prepare(
+    config: TrainConfig, cache: Path, console: Console, phases: dict, scene_edits: tuple = ()
+) -> Prepared:
+    """Demos, dictionary, evaluator and HR stage map for ``config``, from the cache or made
+    (demos and near misses rendered with ``scene_edits``)."""
     from evovla_sb3.data.collect import collect_demos
     from evovla_sb3.data.demos import load_demos, read_manifest
     from evovla_sb3.rewards.calibration import CalibrationConfig, calibrate
@@ -153,7 +160,7 @@ def prepare(config: TrainConfig, cache: Path, console: Console, phases: dict) ->
 
     folder = cache / config.task
     folder.mkdir(parents=True, exist_ok=True)
-    key = _demo_key(config)
+    key = _demo_key(config, scene_edits)
     t0 = time.perf_counter()
     if config.demos_dir is not None:
         demos_dir = Path(config.demos_dir)
@@ -166,6 +173,7 @@ def prepare(config: TrainConfig, cache: Path, console: Console, phases: dict) ->
             seed=config.seed,
             image_size=config.image_size,
             console=console,
+            scene_edits=scene_edits,
         )
     manifest = read_manifest(demos_dir)
     phases["prepare_demos"] += time.perf_counter() - t0
@@ -213,7 +221,7 @@ def prepare(config: TrainConfig, cache: Path, console: Console, phases: dict) ->
             demos = load_demos(demos_dir)
         with _progress(console) as progress:
             evaluator, _ = calibrate(
-                config.task, demos, dictionary, cal, manifest.image_size, progress
+                config.task, demos, dictionary, cal, manifest.image_size, progress, scene_edits
             )
         evaluator.save(ev_file)
     phases["prepare_evaluator"] += time.perf_counter() - t0
@@ -475,7 +483,8 @@ def run_training(
         history = new_history()
         stats = load_task_stats(config.task)
         shaping_config = shaping_config_for(config)
-        prepared = prepare(config, cache, console, history["phases"])
+        edits = source.scene_edits if source is not None else ()
+        prepared = prepare(config, cache, console, history["phases"], edits)
     run = _Run(config, out, console, history, prepared, stats, shaping_config, source)
     phases = history["phases"]
     run.venv = make_venv(

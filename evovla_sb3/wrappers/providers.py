@@ -68,6 +68,10 @@ class ImageProvider(ABC):
     def bind(self, env: gym.Env) -> None:  # noqa: B027 - optional hook
         """Attach to the env the frames come from (needed only by simulator-reading providers)."""
 
+    def is_bound(self) -> bool:
+        """Whether it can serve frames now (a simulator-reading one: once it has an env)."""
+        return self.reads_observation
+
     def check(self, observation_space: gym.Space) -> None:  # noqa: B027 - optional hook
         """Raise :class:`MissingImageError` now if this provider cannot serve the space."""
 
@@ -130,6 +134,9 @@ class RenderImageProvider(ImageProvider):
     def bind(self, env: gym.Env) -> None:
         self.env = env
 
+    def is_bound(self) -> bool:
+        return self.env is not None
+
     def __call__(self, obs: Any, info: dict) -> np.ndarray:
         if self.env is None:
             raise MissingImageError("RenderImageProvider is not bound to an env; call bind(env)")
@@ -152,6 +159,10 @@ class PoseProvider(ABC):
 
     def bind(self, env: gym.Env) -> None:  # noqa: B027 - optional hook
         """Attach to the env the poses come from (needed only by simulator-reading providers)."""
+
+    def is_bound(self) -> bool:
+        """Whether it can serve poses now (a simulator-reading one: once it has an env)."""
+        return self.reads_observation
 
     def yaw_symmetry(self, target: str | None) -> int:
         """Order of the target's symmetry about its z axis (folded by POE); 1 = none."""
@@ -257,6 +268,9 @@ class DiscoversePoseProvider(PoseProvider):
             )
         self._base = base
         self.symmetry = _discoverse_symmetry(base.object_names)
+
+    def is_bound(self) -> bool:
+        return self._base is not None
 
     def yaw_symmetry(self, target: str | None) -> int:
         return self.symmetry.get(target or self._default(), 1)

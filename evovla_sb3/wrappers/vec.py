@@ -190,7 +190,8 @@ class VecEvoVLAReward(VecEnvWrapper):
 
 def _per_env(given, default, n: int, sub_envs, what: str) -> list:
     """One provider per env: a list as given, a shared observation-reading provider, or one
-    ``default(sub_env)`` each (bound to its DummyVecEnv sub-env)."""
+    ``default(sub_env)`` each (bound to its DummyVecEnv sub-env; given ones already bound, e.g.
+    to the simulator under a robot adapter, keep their env)."""
     if isinstance(given, list | tuple):
         if len(given) != n:
             raise MissingPoseError(f"got {len(given)} {what} providers for {n} envs; pass one each")
@@ -212,7 +213,7 @@ def _per_env(given, default, n: int, sub_envs, what: str) -> list:
             )
         providers = [default(env) for env in sub_envs]
     for provider, env in zip(providers, sub_envs or [None] * n, strict=True):
-        if not provider.reads_observation:
+        if not provider.is_bound():
             if env is None:
                 raise MissingPoseError(
                     f"the {what} provider reads the simulator, which only a DummyVecEnv exposes "
