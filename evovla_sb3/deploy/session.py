@@ -331,6 +331,7 @@ def write_stage_figure(before: dict, after: dict, path: Path, task: str) -> Path
         progress = result["stage_progress"]
         sr = result["success_rate"]
         ax.bar(np.arange(len(progress)) + shift, progress, 0.4, label=f"{label} (SR {sr:.0%})")
+    ax.set_xticks(np.arange(len(before["stage_progress"])))
     ax.set_xlabel("ground-truth stage")
     ax.set_ylabel("episodes past it")
     ax.set_ylim(0, 1)
