@@ -11,8 +11,13 @@ from conftest import TINY_TRAIN
 from typer.testing import CliRunner
 
 from evovla_sb3.cli import app
+from evovla_sb3.deploy.robot import SimRobot
 
 runner = CliRunner()
+
+
+class ArmWithoutDemos(SimRobot):
+    """Stands for a real arm's adapter (any Robot subclass other than 'sim')."""
 
 
 def _json_line(result) -> dict:
@@ -147,3 +152,12 @@ def test_without_tags_poe_reads_the_simulator(tiny_bundle):
     out = _json_line(result)
     assert out["tags"] is False and out["tag_detections"] == 0 and out["episodes"] == 1
     assert out["intervention_log"] is None and "stop_lost_tags" not in out["stop_counts"]
+
+
+def test_finetuning_another_robot_needs_its_own_demos(tiny_bundle, tmp_path):
+    _, _, bundle = tiny_bundle
+    args = ["deploy", "--checkpoint", str(bundle), "--task", "stack_reversed"]
+    args += ["--robot", "test_deploy_cli:ArmWithoutDemos", "--finetune-steps", "8"]
+    result = runner.invoke(app, [*args, "--out", str(tmp_path / "ft")])
+    assert result.exit_code == 2, result.output
+    assert "--demos DIR" in result.output and not (tmp_path / "ft").exists()

@@ -123,7 +123,7 @@ def deploy_command(
         cfg = None
         if finetune_steps > 0:
             base = load_config(config) if config is not None else None
-            cfg = finetune_config(bundle, task.value, finetune_steps, episodes, base, demos)
+            cfg = finetune_config(bundle, task.value, finetune_steps, episodes, base, demos, robot)
             validate_run(cfg, out, resume=False)
     except EvoVLAError as err:
         console.print(f"error: {err}", markup=False, highlight=False, soft_wrap=True)

@@ -33,6 +33,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
+from evovla_sb3.deploy.provider import TAG_IMAGE_KEY
 from evovla_sb3.deploy.robot import Robot, RobotObservation
 from evovla_sb3.deploy.safety import SafetyMonitor
 
@@ -70,10 +71,11 @@ class RobotEnv(gym.Env):
     Args:
         robot: the robot (e.g. :class:`~evovla_sb3.deploy.robot.SimRobot`).
         monitor: the safety monitor (default: ``SafetyMonitor()`` with the default limits).
-        tags: an :class:`~evovla_sb3.deploy.provider.AprilTagPoseProvider` for the watchdog on
-            lost tags (it stops when the tag camera sees none of the configured tags for
-            ``max_lost_tag_steps`` steps; one tag hidden under the gripper is normal), or None.
-            Share it with the shaping's POE: each frame is detected once.
+        tags: an :class:`~evovla_sb3.deploy.provider.AprilTagPoseProvider` made with
+            ``AprilTagPoseProvider.for_robot_env``, for the watchdog on lost tags (it stops
+            when the tag camera sees none of the configured tags for ``max_lost_tag_steps``
+            steps; one tag hidden under the gripper is normal), or None. Share it with the
+            shaping's POE: each frame is detected once.
         max_episode_steps: episode cap, steps >= 1 (truncation).
         recorder: an :class:`~evovla_sb3.evaluation.video.EpisodeRecorder` for third-person and
             wrist video of every episode (``episode_<k>_<camera>.mp4``), or None.
@@ -129,10 +131,9 @@ class RobotEnv(gym.Env):
         else:
             self.robot.act(safe.action)
         obs = self.robot.observe()
-        info = self._info(obs, None, [])
         seen = None
-        if self.tags is not None:
-            seen = len(self.tags.poses(None, info)) > 0
+        if self.tags is not None:  # the frame POE reads too: detected once (by content)
+            seen = len(self.tags.poses(None, {TAG_IMAGE_KEY: obs.images[TAG_IMAGE_KEY]})) > 0
         reason = self.monitor.stopped if safe.stop else None
         reason = reason or self.monitor.check(obs, time.monotonic(), tags_needed=seen)
         if reason is not None and not safe.stop:
@@ -174,15 +175,15 @@ class RobotEnv(gym.Env):
             "interventions": kinds,
             "ee_pose": np.concatenate([obs.ee_position, obs.ee_quaternion]),
         }
-        if "tag_image" in obs.images:
-            info["tag_image"] = obs.images["tag_image"]
+        if TAG_IMAGE_KEY in obs.images:
+            info[TAG_IMAGE_KEY] = obs.images[TAG_IMAGE_KEY]
         if "stage_complete" in obs.info:  # the simulator's ground truth: evaluation only
             info["stage_complete"] = np.asarray(obs.info["stage_complete"], bool)
         return info
 
     def _capture(self) -> None:
         if self.recorder is not None:
-            self.recorder.add(self.robot.camera_frames(self.recorder.size))
+            self.recorder.add(self.robot.camera_frames(self._last, self.recorder.size))
 
     def _finish_episode(self) -> None:
         if self.steps == 0:  # nothing happened since the last reset

@@ -101,10 +101,10 @@ class Robot(ABC):
         """Whether the robot ended the episode on its own (e.g. the simulator's time limit)."""
         return False
 
-    def camera_frames(self, size: tuple[int, int]) -> dict[str, np.ndarray]:
-        """Third-person and wrist frames to record, ``(H, W, 3)`` uint8 (default: the last
-        observation's images resized)."""
-        images = self.observe().images
+    def camera_frames(self, obs: RobotObservation, size: tuple[int, int]) -> dict[str, np.ndarray]:
+        """Third-person and wrist frames to record at ``size``, ``(H, W, 3)`` uint8, for the
+        instant of ``obs`` (default: its images resized; no second read of the cameras)."""
+        images = obs.images
         h, w = size
         return {
             "third_person": cv2.resize(images["image"], (w, h)),
@@ -189,7 +189,8 @@ class SimRobot(Robot):
     def episode_over(self) -> bool:
         return self.done
 
-    def camera_frames(self, size: tuple[int, int]) -> dict[str, np.ndarray]:
+    def camera_frames(self, obs: RobotObservation, size: tuple[int, int]) -> dict[str, np.ndarray]:
+        # the simulator is still at obs's instant: render the cameras sharper than the policy's
         return {c: self.base.render_camera(c, size) for c in ("third_person", "wrist")}
 
     def occlude_tags(self, on: bool = True) -> None:

@@ -104,26 +104,27 @@ def make_robot(spec: str, task: str, image_size: int, tag_scene=None, seed: int 
     return robot_class(spec)(task=task, image_size=image_size, tag_scene=tag_scene, seed=seed)
 
 
-def finetune_config(bundle, task: str, steps: int, episodes: int, base=None, demos_dir=None):
+def finetune_config(
+    bundle, task: str, steps: int, episodes: int, base=None, demos_dir=None, robot: str = "sim"
+):
     """The fine-tuning run's validated TrainConfig: ``base``'s fields (None: the defaults) with
     what the protocol fixes: the task, ``steps`` PPO steps, one env (one robot), the bundle's
-    baseline and policy sizes (BC starts from its weights), ``episodes`` final episodes."""
+    policy architecture (BC starts from its weights), ``episodes`` final episodes. A robot
+    other than ``sim`` needs ``demos_dir`` (demonstrations recorded on it)."""
+    from evovla_sb3.training.bundle import POLICY_FIELDS
     from evovla_sb3.training.config import TrainConfig, config_from_dict
 
-    theirs = bundle.config
+    theirs = bundle.config.to_dict()
     data = dataclasses.asdict(base or TrainConfig())
-    data.update(
-        task=task,
-        total_steps=int(steps),
-        n_envs=1,
-        baseline=theirs.baseline,
-        backbone=theirs.backbone,
-        features_dim=theirs.features_dim,
-        image_size=theirs.image_size,
-        eval_episodes=int(episodes),
-    )
+    data.update({key: theirs[key] for key in POLICY_FIELDS})
+    data.update(task=task, total_steps=int(steps), n_envs=1, eval_episodes=int(episodes))
     if demos_dir is not None:
         data["demos_dir"] = str(demos_dir)
+    if robot != "sim" and data.get("demos_dir") is None:
+        raise DeployError(
+            f"--robot {robot} --finetune-steps: the new task's demonstrations must come from "
+            "that robot (teleoperation); record them in our Minari layout and pass --demos DIR"
+        )
     return config_from_dict(data, "the fine-tuning config + evovla deploy")
 
 
@@ -137,7 +138,8 @@ class _RobotSource:
         self.record = record and settings.record is not None
         self.log = InterventionLog(settings.log)  # counts always; a file when settings.log
         self.envs = []
-        self._providers = []
+        self._providers = []  # POE's, one per env made, in order
+        self._tags = []  # the tag providers among them (detection counts)
         self._served = 0
 
     def make_env(self, max_episode_steps):
@@ -163,6 +165,7 @@ class _RobotSource:
                 )
             tags = AprilTagPoseProvider.for_robot_env(AprilTagPoseEstimator(config))
             self._providers.append(tags)
+            self._tags.append(tags)
         elif isinstance(robot, SimRobot):  # POE reads the simulator's true poses
             self._providers.append(DiscoversePoseProvider(robot.env))
         else:
@@ -221,8 +224,8 @@ class _RobotSource:
             "interventions": dict(self.log.counts),
             "intervention_log": str(self.log.path) if self.log.path is not None else None,
             "videos": [v for env in self.envs for v in env.videos],
-            "tag_detections": sum(getattr(p, "detections", 0) for p in self._providers),
-            "tag_lost_requests": sum(getattr(p, "lost", 0) for p in self._providers),
+            "tag_detections": sum(p.detections for p in self._tags),
+            "tag_lost_requests": sum(p.lost for p in self._tags),
         }
 
 
@@ -294,7 +297,7 @@ def finetune_on_robot(
     bundle = load_bundle(checkpoint)
     env_id(task)
     theirs = bundle.config
-    config = config or finetune_config(bundle, task, steps, settings.episodes)
+    config = config or finetune_config(bundle, task, steps, settings.episodes, robot=settings.robot)
     console.print(f"[bold]before[/]: {checkpoint} (trained on {bundle.task}) on {task}")
     before = deploy_checkpoint(checkpoint, task, settings, console, record=False)
     console.print(f"before: SR {before['success_rate']:.0%}; fine-tuning {steps} steps")
@@ -306,7 +309,7 @@ def finetune_on_robot(
     training = {
         "wall_s": round(time.perf_counter() - t0, 1),
         "report": str(Path(out) / "report.json"),
-        "phases_s": report.get("phases"),
+        "phases_s": report["wall_time_s"],
         "demos": config.demos_dir or f"{config.demos} scripted-expert demos (simulation)",
         **source.summary(),
     }

@@ -328,11 +328,21 @@ def clean_partial(checkpoints: str | Path) -> list[Path]:
 SHAPE_FIELDS = ("task", "baseline", "image_size", "backbone", "features_dim", "ablations")
 
 
+#: the fields that fix the policy's architecture (its observation keys and sizes)
+POLICY_FIELDS = tuple(k for k in SHAPE_FIELDS if k != "task")
+
+
+def shape_diff(bundle: Bundle, config: TrainConfig, fields=SHAPE_FIELDS) -> dict[str, tuple]:
+    """``{field: (bundle's value, config's value)}`` for the ``fields`` where they differ."""
+    theirs, ours = bundle.config.to_dict(), config.to_dict()
+    return {k: (theirs.get(k), ours.get(k)) for k in fields if theirs.get(k) != ours.get(k)}
+
+
 def check_compatible(bundle: Bundle, config: TrainConfig, where: str = "--resume") -> None:
     """Raise :class:`BundleError` if ``bundle`` cannot continue / serve ``config``."""
     theirs = bundle.config.to_dict()
     ours = config.to_dict()
-    diff = {k: (theirs.get(k), ours.get(k)) for k in SHAPE_FIELDS if theirs.get(k) != ours.get(k)}
+    diff = shape_diff(bundle, config)
     if diff:
         detail = ", ".join(f"{k}: bundle {a!r} vs requested {b!r}" for k, (a, b) in diff.items())
         raise BundleError(

@@ -337,18 +337,14 @@ class _Run:
 
 
 def _check_same_policy(bundle: Bundle, config: TrainConfig) -> None:
-    """``init_from``'s policy must have the shapes ``config`` builds (its task may differ)."""
-    theirs = bundle.config
-    for key in ("backbone", "features_dim", "image_size"):
-        if getattr(theirs, key) != getattr(config, key):
-            raise TrainInputError(
-                f"init_from {bundle.path}: its policy has {key} = {getattr(theirs, key)!r}, this "
-                f"run {getattr(config, key)!r}; set {key} = {getattr(theirs, key)!r} in the config"
-            )
-    if (theirs.baseline == "evovla") != (config.baseline == "evovla"):
+    """``init_from``'s policy must have the architecture ``config`` builds (its task may
+    differ): the same baseline, image size, backbone, width and ablations."""
+    from evovla_sb3.training.bundle import POLICY_FIELDS, shape_diff
+
+    for key, (theirs, ours) in shape_diff(bundle, config, POLICY_FIELDS).items():
         raise TrainInputError(
-            f"init_from {bundle.path}: a {theirs.baseline!r} policy cannot start a "
-            f"{config.baseline!r} run (their observation keys differ); use the same baseline"
+            f"init_from {bundle.path}: its policy has {key} = {theirs!r}, this run {ours!r}; "
+            f"set {key} = {theirs!r} in the config"
         )
 
 
