@@ -19,6 +19,7 @@ import pytest
 from rich.console import Console
 from typer.testing import CliRunner
 
+from evovla_sb3.envs.base import PROPRIO_DIM
 from evovla_sb3.cli import app
 from evovla_sb3.data.collect import EPISODES_DIR, collect_demos
 from evovla_sb3.data.demos import (
@@ -84,7 +85,7 @@ def test_collect_layout_seeds_and_shapes(reference):
         assert sorted(obs) == ["image", "proprio", "state", "wrist_image"]
         for key in ("image", "wrist_image"):
             assert obs[key].shape == (steps + 1, SIZE, SIZE, 3) and obs[key].dtype == np.uint8
-        assert obs["proprio"].shape == (steps + 1, 14)
+        assert obs["proprio"].shape == (steps + 1, PROPRIO_DIM)
         assert obs["state"].shape == (steps + 1, 21)  # three cubes: position + quaternion
         assert demo.actions.shape == (steps, 7) and demo.actions.dtype == np.float32
         assert np.all(np.abs(demo.actions) <= 1.0)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from conftest import ALL_TASKS, run_expert
 
-from evovla_sb3.envs.expert import MIN_STATE_STEPS
+from evovla_sb3.envs.expert import MIN_STATE_STEPS, ScriptedExpert
 
 FAST_SEEDS = range(3)
 
@@ -90,3 +90,70 @@ def test_expert_success_rate_over_50_seeds(task_name, make):
         f"[{min(lengths)}, {max(lengths)}]"
     )
     assert rate >= 0.95
+
+
+def _run_with(env, seed, edit=None, cap=None):
+    """Run the expert, letting ``edit(expert, action, t)`` change each action; last info."""
+    env.reset(seed=seed)
+    expert = ScriptedExpert(env)
+    for t in range(cap or env.spec.max_episode_steps):
+        action = expert.act()
+        if edit is not None:
+            edit(expert, action, t)
+        _, _, terminated, truncated, info = env.step(action)
+        if terminated or truncated:
+            break
+    return expert, info
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_expert_regrasps_after_a_forced_drop(make, seed):
+    env = make("stack", obs_mode="state")
+    forced = []
+
+    def open_hand_while_carrying(expert, action, t):
+        carrying = expert.state_name == "cube_b/carry" and expert.steps >= 3
+        if (carrying and not forced) or 0 < len(forced) < 4:
+            action[6] = 1.0  # the cube falls out of the hand
+            forced.append(t)
+
+    expert, info = _run_with(env, seed, open_hand_while_carrying)
+    assert len(forced) == 4
+    assert expert.regressions >= 1  # it noticed and went back to the approach
+    assert info["is_success"] and info["stage_gt"] == env.unwrapped.num_stages - 1
+
+
+def test_expert_redoes_a_move_whose_object_was_knocked_off(make):
+    env = make("stack", obs_mode="state")
+    knocked = []
+
+    def knock_cube_b_off(expert, action, t):
+        if expert.state_name == "cube_c/descend" and not knocked:
+            env.unwrapped.physics.set_free_pose("cube_b", (0.30, 0.20, 0.0145))
+            knocked.append(t)
+
+    expert, info = _run_with(env, 2, knock_cube_b_off)
+    assert knocked and expert.regressions >= 1
+    assert info["is_success"]
+
+
+def test_gripper_states_end_on_measured_quantities(make):
+    """Close ramps the measured finger target down and ends when it reaches the goal."""
+    from evovla_sb3.envs.expert import measured_grip_target
+
+    env = make("stack", obs_mode="state")
+    env.reset(seed=0)
+    expert = ScriptedExpert(env)
+    targets = []
+    while True:
+        action = expert.act()
+        if expert.state_name == "cube_b/secure":  # close just judged itself done
+            final = measured_grip_target(env.unwrapped.physics)
+            break
+        if expert.state_name == "cube_b/close":
+            targets.append(measured_grip_target(env.unwrapped.physics))
+        env.step(action)
+    steps = np.diff(targets)
+    assert len(targets) >= 7 and np.all(steps <= 1e-4)  # monotone, rate-limited closing
+    # it ended when the measured target reached the goal (0.5 mm), not after a step count
+    assert abs(final - (0.029 - 0.002)) < 0.0006

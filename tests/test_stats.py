@@ -14,6 +14,7 @@ from conftest import ALL_TASKS
 from rich.console import Console
 from typer.testing import CliRunner
 
+from evovla_sb3.envs.base import PROPRIO_DIM
 from evovla_sb3.cli import app
 from evovla_sb3.data import stats as stats_mod
 from evovla_sb3.data.collect import collect_demos
@@ -152,7 +153,7 @@ def test_normalizer_guards_zero_ranges():
 def test_load_task_stats_by_name(task):
     stats = load_task_stats(task)
     assert stats["task"] == task and stats["count"] == 50 and stats["pacing"] == "fixed"
-    assert len(stats["actions"]["q01"]) == 7 and len(stats["proprio"]["q01"]) == 14
+    assert len(stats["actions"]["q01"]) == 7 and len(stats["proprio"]["q01"]) == PROPRIO_DIM
     for key in ("actions", "proprio"):
         assert np.all(np.array(stats[key]["q01"]) <= np.array(stats[key]["q99"]))
     assert all(-1.0 <= v <= 1.0 for v in stats["actions"]["q01"] + stats["actions"]["q99"])
@@ -183,7 +184,7 @@ def test_normalize_proprio_on_rollout(make):
     assert env._saved_kwargs == {"stats": None, "clip": False}
     raw_space = env.env.observation_space
     assert env.observation_space["state"] == raw_space["state"]
-    assert env.observation_space["proprio"].shape == (14,)
+    assert env.observation_space["proprio"].shape == (PROPRIO_DIM,)
     stats = load_task_stats("stack")
     norm = Normalizer(stats)
     obs, _ = env.reset(seed=1000)  # not a demo seed

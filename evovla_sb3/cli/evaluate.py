@@ -54,6 +54,13 @@ def eval_command(
             help="Folder for MP4s of both cameras, one pair per episode.", file_okay=False
         ),
     ] = None,
+    executor: Annotated[
+        str,
+        typer.Option(
+            help="Checkpoint bundles: execute the action chunk's first action ('first', what "
+            "PPO trains) or its temporal ensemble ('ensemble')."
+        ),
+    ] = "first",
 ) -> None:
     """Roll out POLICY on TASK for EPISODES seeded episodes; print a summary table to stderr.
 
@@ -63,8 +70,15 @@ def eval_command(
     a folder that is not a bundle, a bundle of another task).
     """
     console = Console(stderr=True)
+    from evovla_sb3.evaluation.executors import EXECUTORS
+
+    if executor not in EXECUTORS:
+        raise typer.BadParameter(
+            f"{executor!r} is not an executor; choose one of {', '.join(EXECUTORS)}",
+            param_hint="--executor",
+        )
     if policy not in POLICIES:
-        _eval_bundle(task.value, Path(policy), episodes, seed, json_out, video, console)
+        _eval_bundle(task.value, Path(policy), episodes, seed, json_out, video, console, executor)
         return
     summary = evaluate(task.value, policy, episodes, seed, video_dir=video, console=console)
     console.print(_summary_table(summary))
@@ -100,7 +114,9 @@ def _bundle_table(out: dict) -> Table:
     return table
 
 
-def _eval_bundle(task, path: Path, episodes, seed, json_out, video, console: Console) -> None:
+def _eval_bundle(
+    task, path: Path, episodes, seed, json_out, video, console: Console, executor: str = "first"
+) -> None:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 
     from evovla_sb3.errors import EvoVLAError
@@ -136,6 +152,7 @@ def _eval_bundle(task, path: Path, episodes, seed, json_out, video, console: Con
             episodes,
             seed,
             on_episode=lambda r: progress.update(bar, advance=1, sr=f"{r.success_rate:.0%}"),
+            executor=executor,
         )
     console.print(_bundle_table(out))
     if json_out:

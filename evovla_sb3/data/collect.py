@@ -134,9 +134,14 @@ def _committed(root: Path) -> set[int]:
 
 @contextlib.contextmanager
 def _minari_root(path: Path):
-    """Point Minari's dataset root at ``path`` for the duration (it reads the variable)."""
+    """Point Minari's dataset root at ``path`` for the duration (it reads the variable).
+
+    The path is made absolute: minari 0.5.3 sizes a dataset by joining its folder with the
+    results of globbing that same folder, which repeats a relative folder twice
+    (``demos/stack/.build/.../data/demos/stack/.build/...``) and fails.
+    """
     old = os.environ.get("MINARI_DATASETS_PATH")
-    os.environ["MINARI_DATASETS_PATH"] = str(path)
+    os.environ["MINARI_DATASETS_PATH"] = str(Path(path).resolve())
     try:
         yield
     finally:
@@ -229,13 +234,16 @@ def collect_demos(
 
     Raises:
         DemosError: ``out`` holds a different collection.
+
+    A relative ``out`` is taken from the current directory once, here: everything below
+    (Minari included) works on the absolute folder.
     """
     env_id(task)  # validates the task name before anything is written
     if pacing not in PACINGS:
         raise DemosError(f"pacing={pacing!r} is not valid; choose one of {', '.join(PACINGS)}")
     if episodes < 1:
         raise DemosError(f"episodes={episodes} must be at least 1")
-    root = Path(out)
+    root = Path(out).expanduser().resolve()
     request = Manifest(
         task,
         episodes,

@@ -174,7 +174,13 @@ def read_manifest(root: str | Path) -> Manifest:
 
 
 def dataset_path(root: str | Path, manifest: Manifest) -> Path:
-    return Path(root) / manifest.dataset_id
+    """The absolute folder of the Minari dataset in the demonstration folder ``root``.
+
+    Absolute whatever ``root`` is: minari 0.5.3 repeats a relative dataset folder when it sizes
+    the dataset (``get_size`` joins the folder with its own glob results), so every path handed
+    to Minari goes through here or through ``collect._minari_root``.
+    """
+    return Path(root).expanduser().resolve() / manifest.dataset_id
 
 
 def iter_demos(root: str | Path) -> Iterator[Demo]:

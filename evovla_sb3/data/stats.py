@@ -11,7 +11,10 @@ A stats file (JSON)::
 
     {"task": "stack", "source": "/tmp/demos/stack", "count": 50,
      "actions": {"q01": [...7], "q99": [...7], "mean": [...7], "std": [...7], "steps": N},
-     "proprio": {"q01": [...14], "q99": [...14], "mean": [...14], "std": [...14], "steps": M}}
+     "proprio": {"q01": [...28], "q99": [...28], "mean": [...28], "std": [...28], "steps": M,
+                 "min_span": [...28]}}
+
+``min_span`` (optional) floors each proprio dimension's q01..q99 span (see :class:`Normalizer`).
 
 ``count`` is the number of demos; ``steps`` the number of pooled rows (``T`` per demo for
 actions, ``T + 1`` for proprio, reset observation included).
@@ -60,7 +63,7 @@ def compute_stats(demos: Iterable, task: str | None = None, source: str | None =
 
     Args:
         demos: :class:`~evovla_sb3.data.demos.Demo` objects (or anything with ``actions`` (T, 7)
-            and ``observations["proprio"]`` (T + 1, 14)); read once, one at a time.
+            and ``observations["proprio"]`` (T + 1, D)); read once, one at a time.
         task: the task the demos are of (stored in the result).
         source: where they came from, e.g. the demonstration folder (stored in the result).
 
@@ -83,12 +86,17 @@ def compute_stats(demos: Iterable, task: str | None = None, source: str | None =
         count += 1
     if count == 0:
         raise StatsError("no demonstrations to compute normalization stats from")
+    proprio_stats = _key_stats(np.concatenate(proprio))
+    from evovla_sb3.envs.base import PROPRIO_DIM, PROPRIO_MIN_SPAN
+
+    if len(proprio_stats["q01"]) == PROPRIO_DIM:  # our tasks' layout: physical span floors
+        proprio_stats["min_span"] = PROPRIO_MIN_SPAN.tolist()
     return {
         "task": task,
         "source": source,
         "count": count,
         "actions": _key_stats(np.concatenate(actions)),
-        "proprio": _key_stats(np.concatenate(proprio)),
+        "proprio": proprio_stats,
     }
 
 
@@ -134,6 +142,10 @@ def validate_stats(stats: Any, where: str = "stats") -> dict:
                     f"{where}: {key}.{field} has {values.size} values, the other fields {dims}"
                 )
             dims = values.size
+        if "min_span" in block:
+            span = np.asarray(block["min_span"], dtype=np.float64)
+            if span.shape != (dims,) or not np.all(np.isfinite(span)) or np.any(span < 0):
+                raise StatsError(f"{where}: {key}.min_span must hold {dims} finite numbers >= 0")
     return stats
 
 
@@ -210,9 +222,18 @@ def load_task_stats(task: str, path: str | Path | None = None) -> dict:
     return stats
 
 
-def _scale(lo, hi) -> tuple[np.ndarray, np.ndarray]:
-    """Per-dimension offset and span of the affine map; a flat range becomes a pure centring."""
+def _scale(lo, hi, min_span=None) -> tuple[np.ndarray, np.ndarray]:
+    """Per-dimension offset and span of the affine map; a flat range becomes a pure centring.
+
+    ``min_span`` widens narrower ranges about their midpoint: a quantity the demos barely vary
+    (the gripper's roll, the TCP's angular velocity) is then not blown up into noise that a
+    policy would read as signal, and a policy's small deviation there stays a small input.
+    """
     lo, hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+    if min_span is not None:
+        floor = np.asarray(min_span, dtype=np.float64)
+        mid, half = (lo + hi) / 2, np.maximum(hi - lo, floor) / 2
+        lo, hi = mid - half, mid + half
     span = hi - lo
     flat = span < MIN_RANGE
     # flat: 2 (x - (lo - 1)) / 2 - 1 = x - lo
@@ -222,11 +243,13 @@ def _scale(lo, hi) -> tuple[np.ndarray, np.ndarray]:
 class Normalizer:
     """Maps actions and proprio between their units and the demos' q01..q99 range as [-1, 1].
 
-    ``x_norm = 2 (x - q01) / (q99 - q01) - 1``, per dimension. A dimension whose q01..q99 range
-    is (near) zero (below :data:`MIN_RANGE`, e.g. a constant quaternion component) is only
-    centred, ``x_norm = x - q01``: its demo value maps to 0, nothing is divided by zero and the
-    map stays invertible. Values outside q01..q99 map outside [-1, 1]; pass ``clip=True`` to
-    clip them.
+    ``x_norm = 2 (x - q01) / (q99 - q01) - 1``, per dimension; for proprio a range narrower than
+    the stats' ``min_span`` (physical floors of our tasks' layout,
+    :data:`~evovla_sb3.envs.base.PROPRIO_MIN_SPAN`) is widened to it about its midpoint. A
+    dimension whose q01..q99 range is (near) zero (below :data:`MIN_RANGE`, e.g. a constant
+    quaternion component) is only centred, ``x_norm = x - q01``: its demo value maps to 0,
+    nothing is divided by zero and the map stays invertible. Values outside q01..q99 map
+    outside [-1, 1]; pass ``clip=True`` to clip them.
 
     >>> n = Normalizer({"task": "t", "count": 1,
     ...     "actions": {"q01": [0.0, 1.0], "q99": [2.0, 1.0], "mean": [1, 1], "std": [1, 0]},
@@ -243,7 +266,7 @@ class Normalizer:
         self.task = stats["task"]
         a, p = stats["actions"], stats["proprio"]
         self._a_lo, self._a_span = _scale(a["q01"], a["q99"])
-        self._p_lo, self._p_span = _scale(p["q01"], p["q99"])
+        self._p_lo, self._p_span = _scale(p["q01"], p["q99"], p.get("min_span"))
 
     @classmethod
     def for_task(cls, task: str, path: str | Path | None = None) -> Normalizer:
@@ -268,11 +291,11 @@ class Normalizer:
         return self._inverse(action, self._a_lo, self._a_span)
 
     def normalize_proprio(self, proprio, clip: bool = False) -> np.ndarray:
-        """Proprio (..., 14) in its units -> demo q01..q99 as [-1, 1]."""
+        """Proprio (..., D) in its units -> demo q01..q99 as [-1, 1]."""
         return self._forward(proprio, self._p_lo, self._p_span, clip)
 
     def unnormalize_proprio(self, proprio) -> np.ndarray:
-        """Normalized proprio (..., 14) -> its units."""
+        """Normalized proprio (..., D) -> its units."""
         return self._inverse(proprio, self._p_lo, self._p_span)
 
 
@@ -289,7 +312,7 @@ class NormalizeProprio(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
     >>> env = NormalizeProprio(evovla_sb3.make_env("stack", obs_mode="state"))
     >>> obs, info = env.reset(seed=0)
     >>> obs["proprio"].shape, obs["proprio"].dtype.name
-    ((14,), 'float32')
+    ((28,), 'float32')
     >>> env.observation_space["proprio"].contains(obs["proprio"])
     True
     >>> env.close()

@@ -56,6 +56,7 @@ GRIPPER_DOWN = np.diag([-1.0, 1.0, -1.0])
 _KP = (2000.0, 2000.0, 2000.0, 600.0, 600.0, 300.0)
 _KV = (30.0, 30.0, 25.0, 6.0, 6.0, 3.0)
 FINGER_KP = 600.0  # N/m: grip force ~ FINGER_KP * finger opening error (about 9 N on a 29 mm cube)
+FINGER_KV = 10.0  # N s/m, the finger servos' velocity damping
 
 
 @dataclass(frozen=True)
@@ -140,7 +141,7 @@ def arm_parts(base_pos: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> ArmPart
         for i, (j, kp, kv) in enumerate(zip(ARM_JOINTS, _KP, _KV, strict=True))
     )
     actuators += "\n" + "\n".join(
-        f'<position name="act_{j}" joint="{j}" kp="{FINGER_KP}" kv="10" '
+        f'<position name="act_{j}" joint="{j}" kp="{FINGER_KP}" kv="{FINGER_KV}" '
         f'ctrlrange="0 {FINGER_STROKE}" forcerange="-20 20"/>'
         for j in FINGER_JOINTS
     )

@@ -7,7 +7,10 @@ class does everything that is the same for all three.
 Observation (a ``Dict``; which keys depends on ``obs_mode``):
 
 * ``image`` / ``wrist_image``: third-person and wrist RGB, ``uint8 (H, W, 3)`` (pixels, both);
-* ``proprio``: 6 joint angles (rad), pad opening (m), TCP position (m) and wxyz quaternion (14);
+* ``proprio`` (28): 6 joint angles (rad), pad opening (m), TCP position (m) and wxyz quaternion
+  (the first 14, as in the first version), then 6 joint velocities (rad/s), the opening's velocity
+  (m/s), the TCP's world-frame linear (m/s) and angular (rad/s) velocity and the summed gripper
+  force (N, negative while squeezing): ``PROPRIO_LAYOUT`` names the slices;
 * ``state``: position and wxyz quaternion of every manipulated object (state, both). It is
   privileged: EvoVLAPolicy refuses it unless told ``allow_privileged=True``.
 
@@ -47,7 +50,29 @@ from evovla_sb3.errors import (
 OBS_MODES = ("state", "pixels", "both")
 WORLD_BOUND = 5.0  # m, |position| bound of the observation space (the table plane stops falls)
 SOFT_LIMIT_MARGIN = 0.05  # rad or m beyond a joint limit that the observation space admits
-PROPRIO_DIM = 14
+#: slices of ``obs["proprio"]``; code that reads the first 14 values keeps working
+PROPRIO_LAYOUT = {
+    "joints": slice(0, 6),
+    "opening": slice(6, 7),
+    "tcp_pos": slice(7, 10),
+    "tcp_quat": slice(10, 14),
+    "joint_vel": slice(14, 20),
+    "opening_vel": slice(20, 21),
+    "tcp_linvel": slice(21, 24),
+    "tcp_angvel": slice(24, 27),
+    "grip_force": slice(27, 28),
+}
+PROPRIO_DIM = 28
+#: bounds of the velocity and force entries (the simulator clips nothing; values beyond these
+#: are physically implausible for the arm and are clipped into the space)
+MAX_JOINT_VEL, MAX_OPENING_VEL, MAX_TCP_LINVEL, MAX_TCP_ANGVEL = 20.0, 2.0, 5.0, 20.0
+MAX_GRIP_FORCE = 40.0  # N, both finger servos at their force range
+#: smallest q01..q99 span normalization gives each proprio entry (units of the layout): what a
+#: policy should resolve, not the jitter of quantities the demos hold still (the gripper's
+#: roll stays within 1e-3 of top-down in every demo)
+PROPRIO_MIN_SPAN = np.array(
+    [0.1] * 6 + [0.01] + [0.02] * 3 + [0.1] * 4 + [1.0] * 6 + [0.1] + [0.1] * 3 + [1.0] * 3 + [2.0]
+)
 SUCCESS_CLEARANCE = 0.03  # m, gripper-to-object distance required for success
 SUCCESS_MIN_OPENING = 0.05  # m, the gripper counts as open above this pad-to-pad opening
 
@@ -121,9 +146,16 @@ def _pose_space(n: int) -> spaces.Box:
 def _proprio_space() -> spaces.Box:
     # MuJoCo joint limits are soft constraints: the angles can pass them by a little
     m = SOFT_LIMIT_MARGIN
-    low = np.concatenate([JOINT_LIMITS[:, 0] - m, [-m], [-WORLD_BOUND] * 3, [-1.0] * 4])
+    rates = np.array(
+        [MAX_JOINT_VEL] * 6
+        + [MAX_OPENING_VEL]
+        + [MAX_TCP_LINVEL] * 3
+        + [MAX_TCP_ANGVEL] * 3
+        + [MAX_GRIP_FORCE]
+    )
+    low = np.concatenate([JOINT_LIMITS[:, 0] - m, [-m], [-WORLD_BOUND] * 3, [-1.0] * 4, -rates])
     high = np.concatenate(
-        [JOINT_LIMITS[:, 1] + m, [2 * FINGER_STROKE + m], [WORLD_BOUND] * 3, [1.0] * 4]
+        [JOINT_LIMITS[:, 1] + m, [2 * FINGER_STROKE + m], [WORLD_BOUND] * 3, [1.0] * 4, rates]
     )
     return spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
 
@@ -179,6 +211,8 @@ class DiscoverseEnv(gym.Env, ABC):
         self._warnings = np.zeros(len(_INSTABILITY_WARNINGS), dtype=np.int64)
 
         obs = {"proprio": _proprio_space()}
+        self._twist_buf = np.zeros(6)
+        self._rate_low, self._rate_high = obs["proprio"].low[14:], obs["proprio"].high[14:]
         if obs_mode in ("state", "both"):
             obs["state"] = _pose_space(len(self.object_names))
         if obs_mode in ("pixels", "both"):
@@ -207,6 +241,11 @@ class DiscoverseEnv(gym.Env, ABC):
     @abstractmethod
     def expert_plan(self) -> list[ExpertState]:
         """A fresh list of expert states for the current episode."""
+
+    def expert_moves(self) -> list:
+        """The task's pick-and-place moves (:class:`~evovla_sb3.envs.pick_place.PickPlace`),
+        in plan order: the expert redoes a move whose result no longer stands."""
+        return []
 
     # -- properties ------------------------------------------------------------------------------
     @property
@@ -240,8 +279,8 @@ class DiscoverseEnv(gym.Env, ABC):
             # Never hand SB3 a NaN observation to bootstrap from: repeat the last finite one.
             info = self._info(success=False, unstable=unstable)
             return self._last_obs, 0.0, False, True, info
-        self.tracker.update(self.physics)
         success = self._success()
+        self.tracker.update(self.physics, success)
         obs = self._observe()
         self._last_obs = obs
         return obs, float(success), success, False, self._info(success, 0)
@@ -319,7 +358,12 @@ class DiscoverseEnv(gym.Env, ABC):
         proprio[7:10] = arm.tcp_pos
         quat = np.empty(4)
         mujoco.mju_mat2Quat(quat, d.site_xmat[arm.site_id])
-        proprio[10:] = quat
+        proprio[10:14] = quat
+        proprio[14:20] = d.qvel[arm.dof_idx]
+        proprio[20] = self.physics.opening_velocity
+        proprio[21:27] = self.physics.tcp_velocity(self._twist_buf)
+        proprio[27] = self.physics.grip_force_signed
+        np.clip(proprio[14:], self._rate_low, self._rate_high, out=proprio[14:])
         obs = {"proprio": proprio}
         if self.obs_mode != "pixels":
             obs["state"] = self.physics.object_state(self._state_buf).astype(np.float32)

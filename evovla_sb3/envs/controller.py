@@ -73,6 +73,7 @@ class EEController:
         self.qpos_idx = np.array([j.qposadr[0] for j in joints])
         self.dof_idx = np.array([j.dofadr[0] for j in joints])
         self.finger_qpos_idx = np.array([model.joint(j).qposadr[0] for j in FINGER_JOINTS])
+        self.finger_dof_idx = np.array([model.joint(j).dofadr[0] for j in FINGER_JOINTS])
         self.arm_act = np.array([model.actuator(f"act_{j}").id for j in ARM_JOINTS])
         self.finger_act = np.array([model.actuator(f"act_{j}").id for j in FINGER_JOINTS])
         self._scratch = mujoco.MjData(model)  # kinematics of candidate joint targets

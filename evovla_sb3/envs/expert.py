@@ -2,14 +2,28 @@
 
 An expert is a list of :class:`ExpertState`. Each state names a TCP target (position and yaw of
 the top-down gripper), a gripper command, and when it is done. :class:`ScriptedExpert` turns the
-current state into an action with a saturated proportional law (full correction per step, the
-translation vector capped in norm so the TCP moves on straight lines), so the expert never
-touches the simulator except to read it: replaying its actions from the same seed reproduces the
-episode.
+current state into an action, so the expert never touches the simulator except to read it:
+replaying its actions from the same seed reproduces the episode.
 
-Every state lasts at least ``MIN_STATE_STEPS`` = 6 control steps (the QC rule of the paper's stage
-dictionaries), and at most its ``max_steps`` (then the expert moves on; the episode will usually
-fail, which the success check reports honestly).
+The expert is built to be *learnable*: its action is a function of what a policy observes
+(``proprio``: joint angles and velocities, finger opening and its velocity, TCP pose and twist,
+gripper force; plus the object poses), as far as physics allows (DESIGN.md section 3):
+
+* moves follow a distance-keyed profile (``GAIN`` of the remaining distance per step, capped at
+  the state's speed), so the speed at any point is a function of where the TCP is, and short
+  moves still take about ``MIN_STATE_STEPS`` steps, with no idle dwell at the target;
+* gripper states move the finger target at ``GRIP_RATE`` per step from the target *measured*
+  now (the opening plus the finger force over the servo gain), and end on measured quantities
+  (the opening reached, the grip force reached), never on a step counter;
+* :meth:`ScriptedExpert.act` re-derives its state from the physics every step: a state whose
+  precondition fails (the object slipped out of the hand, a placed object was knocked off)
+  sends the expert back to the approach of the move that must be redone, and an approach ends
+  as soon as the TCP is in the descent corridor, whichever path brought it there. This makes
+  the expert a labeller for states a learner visits (DAgger, :mod:`evovla_sb3.data.dagger`).
+
+``MIN_STATE_STEPS`` remains a floor on a state's duration (the QC rule of the paper's stage
+dictionaries): the profiles are tuned so that it rarely binds (``ScriptedExpert.floor_waits``
+counts the steps it did).
 """
 
 from __future__ import annotations
@@ -20,16 +34,20 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
-from evovla_sb3.envs.arm import GRIPPER_DOWN
+from evovla_sb3.envs.arm import FINGER_KP, FINGER_KV, GRIPPER_DOWN
 from evovla_sb3.envs.controller import MAX_ROTATION, MAX_TRANSLATION
 from evovla_sb3.envs.physics import Physics
 
 MIN_STATE_STEPS = 7
-DECELERATION = 0.5  # fraction of the remaining distance covered per step near a target
-#: slowest time-scaled speed (fraction of the per-step limit): tiny corrections still move briskly
-#: and then pause, rather than crawling through the whole state
-MIN_SCALED_SPEED = 0.3
-RAMP_STEPS = MIN_STATE_STEPS - 1  # gripper ramps (close, squeeze, release) take this many steps
+#: fraction of the remaining distance covered per step: a 4 cm move to a 3 mm tolerance takes
+#: 7 steps, so short moves meet MIN_STATE_STEPS by the profile, not by waiting at the target
+GAIN = 0.3
+MIN_STEP = 0.0015  # m, smallest translation per step (the tail of a move does not crawl)
+#: m per control step that gripper states move the finger target (pad-to-pad): a 32 mm close
+#: takes 8 steps
+GRIP_RATE = 0.004
+GRIP_DONE = 0.0005  # m, a gripper state's target counts as reached within this
+CORRIDOR_XY = 0.004  # m, xy radius of the descent corridor that ends an approach early
 OPEN, CLOSED = 1.0, -1.0
 
 Target = Callable[[Physics, dict], tuple[np.ndarray, float]]
@@ -54,6 +72,37 @@ def opening_command(opening: float) -> float:
     return float(np.clip(opening / 0.04 - 1.0, -1.0, 1.0))
 
 
+def measured_grip_target(phys: Physics) -> float:
+    """The pad-to-pad finger target (m) the gripper is servoing to, as its sensors tell it.
+
+    A position servo's force is ``kp (target - q) - kv dq``, so the target is the opening plus
+    the summed finger force (and damping) over the gain: observed quantities (``proprio``'s
+    opening, its velocity and the gripper force).
+    """
+    force = phys.grip_force_signed + FINGER_KV * phys.opening_velocity
+    return float(phys.opening + force / FINGER_KP)
+
+
+def grip_toward(goal: float, rate: float = GRIP_RATE) -> Callable[[Physics, int], float]:
+    """Gripper law: move the measured finger target towards ``goal`` (m) by ``rate`` per step."""
+
+    def grip(phys: Physics, steps: int) -> float:
+        now = measured_grip_target(phys)
+        return opening_command(now + float(np.clip(goal - now, -rate, rate)))
+
+    grip.goal = goal  # type: ignore[attr-defined]  # read by grip_reached
+    return grip
+
+
+def grip_reached(goal: float) -> Callable[[Physics, dict], bool]:
+    """Done condition of a gripper state: the measured finger target is at ``goal`` (m)."""
+
+    def done(phys: Physics, memory: dict) -> bool:
+        return abs(measured_grip_target(phys) - goal) < GRIP_DONE
+
+    return done
+
+
 @dataclass
 class ExpertState:
     """One expert state.
@@ -61,15 +110,23 @@ class ExpertState:
     Args:
         name: matches the ground-truth stage it is aligned with.
         target: ``(physics, memory) -> (tcp_position, yaw)``; evaluated every step.
-        grip: ``(physics, steps_in_state) -> gripper action``.
+        grip: ``(physics, steps_in_state) -> gripper action``; the shipped experts' grips read
+            the physics only (:func:`grip_toward`), the step count serves perturbations.
         tol: position tolerance (m) for ``done_when="reached"``.
-        done_when: ``"reached"`` (TCP within ``tol`` and yaw within 0.05 rad) or ``"dwell"``
-            (after ``dwell`` steps).
-        dwell: steps for ``"dwell"`` states.
+        done_when: ``"reached"`` (TCP within ``tol`` and yaw within 0.05 rad) or ``"hold"``
+            (the TCP holds its target; only ``extra_done`` ends the state, e.g.
+            :func:`grip_reached`).
         on_enter: hook to record things in the expert's memory (e.g. the in-hand offset).
         max_steps: give up on the state after this many steps.
         speed: fraction (0, 1] of the controller's per-step translation limit to move at.
         extra_done: an additional condition for leaving the state.
+        valid: ``(physics, memory) -> bool``, the state's precondition (e.g. the object is in
+            hand while lifting); when it fails the expert goes back to ``fallback``.
+        fallback: name of the state to go back to when ``valid`` fails.
+        skip: ``(physics, memory) -> bool``: the state's purpose is already served (e.g. the TCP
+            is in the descent corridor during an approach); it ends at once, floor included.
+        move: the object whose pick-and-place move this state belongs to (``None``: none); the
+            expert redoes an earlier move whose object is no longer where that move left it.
     """
 
     name: str
@@ -77,11 +134,14 @@ class ExpertState:
     grip: Callable[[Physics, int], float]
     tol: float = 0.004
     done_when: str = "reached"
-    dwell: int = MIN_STATE_STEPS
     on_enter: Callable[[Physics, dict], None] | None = None
     max_steps: int = 60
     speed: float = 1.0
     extra_done: Callable[[Physics, dict], bool] | None = field(default=None)
+    valid: Callable[[Physics, dict], bool] | None = None
+    fallback: str | None = None
+    skip: Callable[[Physics, dict], bool] | None = None
+    move: str | None = None
 
 
 @dataclass(frozen=True)
@@ -110,17 +170,31 @@ class Pacing:
 class ScriptedExpert:
     """Runs a task's expert plan on an env; call :meth:`act` once per control step.
 
+    The plan is a list of states, but which state applies is re-checked against the physics at
+    every step (module docstring), so the expert recovers from drops and can label states that
+    another policy reached (``act`` on any state of the env, as DAgger's labeller does).
+
     Args:
         env: a Discoverse-L env (the unwrapped one is used; the expert reads its physics).
         pacing: ``None`` for the regular expert, or a :class:`Pacing` to randomize each state.
         rng: the generator pacing draws from (required with ``pacing``); seed it per episode.
+        recover: go back when the physics undid a state's precondition or a finished move
+            (default True); scripted perturbations (near misses) that deviate on purpose turn
+            it off.
     """
 
-    def __init__(self, env, pacing: Pacing | None = None, rng: np.random.Generator | None = None):
+    def __init__(
+        self,
+        env,
+        pacing: Pacing | None = None,
+        rng: np.random.Generator | None = None,
+        recover: bool = True,
+    ):
         if pacing is not None and rng is None:
             raise ValueError("ScriptedExpert(pacing=...) needs a seeded rng=np.random.Generator")
         self.env = env.unwrapped
         self.pacing, self.rng = pacing, rng
+        self.recover = recover
         self.plan: list[ExpertState] = []
         self.reset()
 
@@ -132,6 +206,12 @@ class ScriptedExpert:
         self.index, self.steps, self.memory = 0, 0, {}
         self._entered = False
         self._speed, self._extra, self._held = 1.0, 0, 0
+        #: steps a state was kept only by the MIN_STATE_STEPS floor (its goal already met)
+        self.floor_waits = 0
+        #: times the expert went back to redo something (a drop, a knocked-off object)
+        self.regressions = 0
+        moves = getattr(self.env, "expert_moves", None)
+        self._moves = {m.obj: m for m in moves()} if moves is not None else {}
 
     def _enter(self, state: ExpertState, phys: Physics) -> None:
         if state.on_enter is not None:
@@ -143,40 +223,73 @@ class ScriptedExpert:
             self._extra = int(
                 self.rng.integers(self.pacing.extra_dwell[0], self.pacing.extra_dwell[1] + 1)
             )
-        if state.done_when == "reached":
-            # Time-scale short moves to fill the minimum state duration: the arm then arrives as
-            # the state ends instead of idling at the target, so the physical event that ends
-            # the stage and the state boundary coincide.
-            pos, _ = state.target(phys, self.memory)
-            cruise_steps = MIN_STATE_STEPS - 1  # the last steps decelerate
-            spread = np.linalg.norm(pos - phys.tcp) / (cruise_steps * MAX_TRANSLATION)
-            self._speed = min(self._speed, max(spread / state.speed, MIN_SCALED_SPEED))
 
     @property
     def state_name(self) -> str:
         return self.plan[self.index].name if self.index < len(self.plan) else "done"
 
-    def _advance_if_done(self, state: ExpertState, phys: Physics, pos, yaw) -> bool:
-        if self.steps < max(MIN_STATE_STEPS, state.dwell if state.done_when == "dwell" else 0):
-            return False
-        if self.steps >= state.max_steps:
-            return True
-        if state.done_when == "dwell":
-            done = True
-        else:
+    def _goal_met(self, state: ExpertState, phys: Physics, pos, yaw) -> bool:
+        if state.done_when == "reached":
             err = np.linalg.norm(pos - phys.tcp)
             rot = np.linalg.norm(rotation_error(yaw_down(yaw), phys.arm.tcp_mat))
             done = err < state.tol and rot < 0.05
+        else:
+            done = True
         if done and state.extra_done is not None:
             done = state.extra_done(phys, self.memory)
-        if done and self._held < self._extra:  # paced: linger at the target a little longer
+        return bool(done)
+
+    def _advance_if_done(self, state: ExpertState, phys: Physics, pos, yaw) -> bool:
+        if state.skip is not None and state.skip(phys, self.memory):
+            return True
+        met = self._goal_met(state, phys, pos, yaw)
+        if self.steps < MIN_STATE_STEPS:
+            self.floor_waits += int(met)
+            return False
+        if self.steps >= state.max_steps:
+            return True
+        if met and self._held < self._extra:  # paced: linger at the target a little longer
             self._held += 1
             return False
-        return done
+        return met
+
+    def _go_to(self, name: str) -> None:
+        """Go back to state ``name`` (or, when an edited plan lacks it, to the first state of
+        the same move)."""
+        prefix = name.split("/", 1)[0] + "/"
+        for match in (lambda n: n == name, lambda n: n.startswith(prefix)):
+            for i, state in enumerate(self.plan):
+                if match(state.name):
+                    self.index, self.steps, self._entered = i, 0, False
+                    self.regressions += 1
+                    return
+        raise ValueError(f"expert plan has no state {name!r} to fall back to")
+
+    def _resync(self, phys: Physics) -> None:
+        """Go back when the physics undid what earlier states achieved (module docstring)."""
+        if not self.recover or self.index >= len(self.plan):
+            return
+        state = self.plan[self.index]
+        # an earlier, finished move (its rise passed) whose object was knocked off its place
+        # is redone first
+        done_moves: list[str] = []
+        for prior in self.plan[: self.index]:
+            move = self._moves.get(prior.move) if prior.move is not None else None
+            if move is not None and prior.name == f"{move.prefix}/rise":
+                done_moves.append(prior.move)
+        for obj in done_moves:
+            move = self._moves[obj]
+            if not move.achieved(phys):
+                self._go_to(f"{move.prefix}/approach")
+                return
+        if state.valid is not None and state.fallback is not None:
+            if not state.valid(phys, self.memory):
+                self._go_to(state.fallback)
 
     def act(self) -> np.ndarray:
         """Return the next 7-D action in [-1, 1]."""
         phys = self.env.physics
+        self._resync(phys)
         while self.index < len(self.plan):
             state = self.plan[self.index]
             if not self._entered:
@@ -192,12 +305,17 @@ class ScriptedExpert:
             return action
         self.steps += 1
         action = np.empty(7)
-        # scale the whole vector, not each axis: the TCP moves on straight lines; and slow down
-        # over the last few centimetres (half the remaining distance per step), so each move
-        # ends in a visible pause, as a real arm's does
-        speed = state.speed * self._speed
-        move = DECELERATION * (pos - phys.tcp) / MAX_TRANSLATION
-        action[:3] = move / max(1.0, float(np.linalg.norm(move)) / speed)
+        # the profile is keyed to the remaining distance (observable), not to the time in the
+        # state: GAIN of it per step, at least MIN_STEP, capped at the state's speed; the whole
+        # vector is scaled, so the TCP moves on straight lines
+        delta = pos - phys.tcp
+        dist = float(np.linalg.norm(delta))
+        if dist > 1e-9:
+            cap = state.speed * self._speed * MAX_TRANSLATION
+            step = min(cap, max(GAIN * dist, min(MIN_STEP, dist)))
+            action[:3] = delta * (step / dist) / MAX_TRANSLATION
+        else:
+            action[:3] = 0.0
         action[3:6] = np.clip(
             rotation_error(yaw_down(yaw), phys.arm.tcp_mat) / MAX_ROTATION, -1.0, 1.0
         )

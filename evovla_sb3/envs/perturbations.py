@@ -107,7 +107,8 @@ class NearMissPolicy(ABC):
         """Start an episode (call after ``env.reset``); draws from ``default_rng(seed)``."""
         self._env = env.unwrapped
         self._rng = np.random.default_rng(seed)
-        self._expert = ScriptedExpert(env)
+        # the perturbation deviates on purpose: the expert must not recover from it
+        self._expert = ScriptedExpert(env, recover=False)
         objects = moves_of(self._expert.plan)
         if not objects:
             raise NearMissError(f"{self._env.task_name}: the expert plan has no pick-and-place")

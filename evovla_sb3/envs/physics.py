@@ -37,6 +37,7 @@ class Physics:
         self._body_geoms: dict[str, np.ndarray] = {}
         self._ids: dict[str, int] = {}
         self.initial_pos: dict[str, np.ndarray] = {}  # object positions at reset (set by the env)
+        self._vel6 = np.zeros(6)
 
     # -- object state ------------------------------------------------------------------------
     def body_id(self, name: str) -> int:
@@ -82,6 +83,27 @@ class Physics:
     @property
     def opening(self) -> float:
         return self.arm.finger_opening
+
+    @property
+    def opening_velocity(self) -> float:
+        """Rate of change of the pad-to-pad opening (m/s)."""
+        return float(self.data.qvel[self.arm.finger_dof_idx].sum())
+
+    @property
+    def grip_force_signed(self) -> float:
+        """Summed finger actuator force (N): negative while the fingers squeeze, ~0 when free.
+
+        It is what a real gripper's motor current reports, so it is part of ``proprio``.
+        """
+        return float(self.data.actuator_force[self.arm.finger_act].sum())
+
+    def tcp_velocity(self, out: np.ndarray) -> np.ndarray:
+        """Fill ``out`` (6) with the TCP's world linear (m/s) then angular (rad/s) velocity."""
+        mujoco.mj_objectVelocity(
+            self.model, self.data, mujoco.mjtObj.mjOBJ_SITE, self.arm.site_id, self._vel6, 0
+        )
+        out[:3], out[3:] = self._vel6[3:], self._vel6[:3]
+        return out
 
     def body_geoms(self, name: str) -> np.ndarray:
         if name not in self._body_geoms:

@@ -32,8 +32,11 @@ import numpy as np
 from evovla_sb3.envs.arm import FINGER_KP
 from evovla_sb3.envs.expert import (
     CLOSED,
-    RAMP_STEPS,
+    CORRIDOR_XY,
     ExpertState,
+    grip_reached,
+    grip_toward,
+    measured_grip_target,
     opening_command,
     rotation_error,
     yaw_down,
@@ -56,6 +59,13 @@ SQUEEZE_DEPTH = 0.024  # m, how far below the object's width the secure state dr
 #: fraction of the full squeeze force (FINGER_KP x depth) that counts as a secure grasp: reached
 #: late in the secure state's ramp, so the stage ends about when the expert's state does
 GRIP_FORCE_FRACTION = 0.85
+#: m above the grasp point below which an approach climbs back up rather than moving sideways:
+#: the pads end 1 cm below the TCP, so they stay ~2 cm above a 3 cm object's top
+APPROACH_FLOOR = 0.045
+#: control steps the squeeze takes to reach the secure force (its rate follows from the depth
+#: needed, so thin handles and cubes alike take this long)
+SECURE_STEPS = 7
+RELEASE_RATE = 0.008  # m/step of the release: from the squeeze to the pre-grasp opening in ~7
 
 
 @dataclass(frozen=True)
@@ -77,6 +87,10 @@ class PickPlace:
             steps before the 3 cm clearance of the final stage (and success) is reached.
         place_tol: xy tolerance (m) of the lower/release stages.
         final: the task's last move: its rise stage completes at the success clearance alone.
+        achieved_fn: ``physics -> bool``, whether the move's result still stands (the expert
+            redoes the move when it stops holding); ``None``: the object is near its place
+            (twice the place tolerance in xy, 1 cm in z) and out of the hand.
+        name: prefix of the state and stage names; ``None``: the object's name.
     """
 
     obj: str
@@ -92,6 +106,20 @@ class PickPlace:
     rise_speed: float = 0.3
     place_tol: float = 0.01
     final: bool = False
+    achieved_fn: Callable[[Physics], bool] | None = None
+    name: str | None = None
+
+    @property
+    def prefix(self) -> str:
+        return self.name or self.obj
+
+    def achieved(self, phys: Physics) -> bool:
+        """The move's result stands: the object is (still) placed and not in the hand."""
+        if self.achieved_fn is not None:
+            return bool(self.achieved_fn(phys))
+        delta = phys.pos(self.obj) - self.place(phys)
+        near = np.hypot(delta[0], delta[1]) < 2 * self.place_tol and abs(delta[2]) < 0.01
+        return bool(near) and not phys.grasped(self.obj)
 
     # -- geometry ------------------------------------------------------------------------------
     def grasp_point(self, phys: Physics) -> np.ndarray:
@@ -158,19 +186,29 @@ class PickPlace:
         def rise(ph: Physics) -> bool:
             # a task's last rise uses only the success clearance, so that its last stage and its
             # success land on the same step; the others also want most of the rise done
+            # (or, whatever path the hand leaves by, 5 cm clear of the object)
             height = self.grasp_offset[2] + (0.0 if self.final else 0.8 * self.rise_height)
             above = ph.tcp[2] > ph.pos(self.obj)[2] + height
-            return self._placed(ph) and bool(above) and ph.gripper_clear([self.obj], 0.03)
+            if not (self._placed(ph) and ph.gripper_clear([self.obj], 0.03)):
+                return False
+            return bool(above) or ph.gripper_clear([self.obj], 0.05)
 
         preds = (approach, descend, close, secure, lift, carry, lower, release, rise)
         return [Stage(f"{p}/{n}", f) for n, f in zip(STATE_NAMES, preds, strict=True)]
 
     # -- expert states ---------------------------------------------------------------------------
     def expert_states(self, prefix: str | None = None) -> list[ExpertState]:
-        """The nine expert states aligned with :meth:`stages`."""
-        p = prefix or self.obj
+        """The nine expert states aligned with :meth:`stages`.
+
+        Grippers move by :func:`~evovla_sb3.envs.expert.grip_toward` and end on the measured
+        finger target or force; lift, carry and lower need the object in hand and close and
+        secure the TCP at the object, else the expert goes back to this move's approach.
+        """
+        p = prefix or self.prefix
         w, gy, py = self.width, self.grasp_yaw, self._place_yaw
         key = f"{p}/"
+        approach = f"{p}/approach"
+        pre_open = w + 0.03  # m, narrow pre-grasp opening spares neighbours
 
         def grasp_target(ph, mem):
             return self.grasp_point(ph), gy
@@ -202,42 +240,74 @@ class PickPlace:
         def lower_target(ph, mem):
             return placed_tcp(ph, mem) + (0.0, 0.0, 0.002), py
 
-        rising = {}  # this plan's opening at the start of the rise
-
         def rise_enter(ph, mem):
             mem[key + "rise"] = ph.tcp + (0.0, 0.0, self.rise_height)
-            rising["opening"] = ph.opening
 
-        def ramp(start: float, end: float):
-            def grip(ph, steps):
-                frac = min(1.0, steps / RAMP_STEPS)
-                return opening_command(start + frac * (end - start))
+        def in_corridor(ph, mem):
+            """TCP over the grasp point, between it and the pre-grasp height, fingers open."""
+            d = ph.tcp - self.grasp_point(ph)
+            over = np.hypot(d[0], d[1]) < CORRIDOR_XY and 0.004 < d[2] < self.approach_height
+            return bool(over and ph.opening > w + 0.015 and self._aligned(ph, gy, 0.05))
 
-            return grip
+        def at_object(ph, mem):
+            return bool(np.linalg.norm(ph.tcp - self.grasp_point(ph)) < 0.02)
+
+        def in_hand(ph, mem):
+            left, right = ph.pads_touching(self.obj)
+            return left or right
+
+        def secured(ph, mem):
+            return ph.grasped(self.obj) and self._grip_force(ph) > self._secure_force
 
         def fixed(value):
             return lambda ph, steps: value
 
-        pre_open = opening_command(w + 0.03)  # narrow pre-grasp opening spares neighbours
-        above = ExpertState(
-            f"{p}/approach",
-            lambda ph, mem: (self.grasp_point(ph) + (0.0, 0.0, self.approach_height), gy),
-            fixed(pre_open),
-            tol=0.005,
-            max_steps=80,
-        )
-        return [
-            above,
-            ExpertState(f"{p}/descend", grasp_target, fixed(pre_open), tol=0.003),
+        squeeze = w - min(w, SQUEEZE_DEPTH)
+        # from the close's goal (2 mm inside the object) to the secure depth in SECURE_STEPS
+        secure_rate = (GRIP_FORCE_FRACTION * min(w, SQUEEZE_DEPTH) - 0.002) / (SECURE_STEPS - 0.5)
+        released = grip_reached(pre_open)
+
+        def approach_target(ph, mem):
+            # above the grasp point; a hand already lower (a learner's, or after a drop) that is
+            # clear of the object's top corrects xy at its own height instead of climbing back
+            target = self.grasp_point(ph) + (0.0, 0.0, self.approach_height)
+            floor = self.grasp_point(ph)[2] + APPROACH_FLOOR
+            if floor < ph.tcp[2] < target[2]:
+                target[2] = ph.tcp[2]
+            return target, gy
+
+        states = [
+            ExpertState(
+                approach,
+                approach_target,
+                grip_toward(pre_open, rate=1.0),
+                tol=0.005,
+                max_steps=80,
+                skip=in_corridor,
+            ),
+            ExpertState(
+                f"{p}/descend",
+                grasp_target,
+                grip_toward(pre_open, rate=1.0),
+                tol=0.003,
+                valid=lambda ph, mem: bool(np.hypot(*(ph.tcp - self.grasp_point(ph))[:2]) < 0.015),
+            ),
             ExpertState(
                 f"{p}/close",
                 hold,
-                ramp(w + 0.03, w - 0.002),
-                done_when="dwell",
+                grip_toward(w - 0.002),
+                done_when="hold",
+                extra_done=grip_reached(w - 0.002),
                 on_enter=remember_hold(gy),
+                valid=at_object,
             ),
             ExpertState(
-                f"{p}/secure", hold, ramp(w - 0.002, w - min(w, SQUEEZE_DEPTH)), done_when="dwell"
+                f"{p}/secure",
+                hold,
+                grip_toward(squeeze, rate=secure_rate),
+                done_when="hold",
+                extra_done=secured,
+                valid=at_object,
             ),
             ExpertState(
                 f"{p}/lift",
@@ -245,6 +315,7 @@ class PickPlace:
                 fixed(CLOSED),
                 tol=0.006,
                 on_enter=lift_enter,
+                valid=in_hand,
             ),
             ExpertState(
                 f"{p}/carry",
@@ -253,22 +324,32 @@ class PickPlace:
                 tol=0.004,
                 on_enter=carry_enter,
                 max_steps=80,
+                valid=in_hand,
             ),
-            ExpertState(f"{p}/lower", lower_target, fixed(CLOSED), tol=0.003),
+            ExpertState(f"{p}/lower", lower_target, fixed(CLOSED), tol=0.003, valid=in_hand),
             ExpertState(
                 f"{p}/release",
                 hold,
-                ramp(w - 0.002, w + 0.03),
-                done_when="dwell",
+                grip_toward(pre_open, rate=RELEASE_RATE),
+                done_when="hold",
+                extra_done=lambda ph, mem: (
+                    released(ph, mem) and not any(ph.pads_touching(self.obj))
+                ),
                 on_enter=remember_hold(py),
             ),
             ExpertState(
                 f"{p}/rise",
                 lambda ph, mem: (mem[key + "rise"], py),
-                # keep the fingers as they are: spreading them would reach the clearance too soon
-                lambda ph, steps: opening_command(rising["opening"]),
+                # keep the fingers where they are (the measured target): spreading them would
+                # reach the clearance too soon
+                lambda ph, steps: opening_command(measured_grip_target(ph)),
                 tol=0.006,
                 on_enter=rise_enter,
                 speed=self.rise_speed,
             ),
         ]
+        for state in states[1:]:
+            state.fallback = approach
+        for state in states:
+            state.move = self.obj
+        return states

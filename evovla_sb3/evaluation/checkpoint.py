@@ -120,6 +120,8 @@ def evaluate_model(
     probe: tuple | None = None,
     deterministic: bool = True,
     on_episode=None,
+    executor: str = "first",
+    score: bool = True,
 ) -> PolicyEval:
     """Roll ``model`` out for ``episodes`` seeded episodes on ``venv``; SR, HR, stage progress.
 
@@ -134,7 +136,14 @@ def evaluate_model(
             separate StageTerm); None reads the shaping's infos.
         deterministic: act with the Gaussian's mean (True) or sample.
         on_episode: optional callback ``(result_so_far)`` after each finished episode.
+        executor: how the action chunk is executed (:mod:`evovla_sb3.evaluation.executors`):
+            ``"first"`` (the chunk's first action, what PPO trains) or ``"ensemble"``
+            (temporal ensembling, deterministic).
+        score: measure the Hallucination Rate (False for envs without cameras: HR is then
+            reported undefined, with no step above theta).
     """
+    from evovla_sb3.evaluation.executors import make_executor
+
     if episodes < 1:
         raise CheckpointEvalError(f"episodes={episodes} must be >= 1")
     n = venv.num_envs
@@ -145,18 +154,23 @@ def evaluate_model(
     )
     finals = []
     stage_probe = None if probe is None else _StageProbe(probe[0], probe[1], n, probe[2])
+    kwargs = {"deterministic": deterministic} if executor == "first" else {}
+    act = make_executor(executor, model, **kwargs)
     for start in range(0, episodes, n):
         active = np.arange(n) < min(n, episodes - start)
         venv.seed(seed + start)
         obs = venv.reset()
         finished = np.zeros(n, bool)
         length = np.zeros(n, int)
+        act.reset(n)
         while not finished[active].all():
-            actions, _ = model.predict(obs, deterministic=deterministic)
-            obs, _, dones, infos = venv.step(actions)
+            obs, _, dones, infos = venv.step(act(obs))
             dones = np.asarray(dones, bool)
+            act.episode_done(dones)
             counting = active & ~finished
-            if stage_probe is not None:
+            if not score:  # no camera to score (the privileged-state policy): HR undefined
+                u, k_scored = np.zeros(n), np.zeros(n, int)
+            elif stage_probe is not None:
                 u, k_scored = stage_probe.step(obs, infos, dones)
             else:
                 u = np.array([float(info["stage_score"]) for info in infos])
@@ -197,6 +211,7 @@ def evaluate_bundle(
     on_episode=None,
     source=None,
     other_task: bool = False,
+    executor: str = "first",
 ) -> tuple[dict, PolicyEval]:
     """Evaluate a checkpoint bundle on ``task``: ``(json dict, PolicyEval)``.
 
@@ -231,18 +246,28 @@ def evaluate_bundle(
         dictionary,
         cfg.max_episode_steps,
         source,
+        privileged=getattr(cfg, "privileged", False),
     )
     try:
         restore_shaping(shaping_of(venv), bundle.shaping_state(), episodes=False)
         model = bundle.load_model(device="cpu")
         stage_map = {int(k): int(v) for k, v in (bundle.meta.get("hr_stage_map") or {}).items()}
         probe = None
-        if bundle.shaping_config is None:
+        privileged = getattr(cfg, "privileged", False)
+        if bundle.shaping_config is None and not privileged:
             from evovla_sb3.rewards.sar import SARConfig
 
             probe = (evaluator, dictionary, SARConfig())
         result = evaluate_model(
-            model, venv, episodes, seed, stage_map or None, probe=probe, on_episode=on_episode
+            model,
+            venv,
+            episodes,
+            seed,
+            stage_map or None,
+            probe=probe,
+            on_episode=on_episode,
+            executor=executor,
+            score=not privileged,
         )
     finally:
         venv.close()
@@ -251,6 +276,7 @@ def evaluate_bundle(
         "policy": str(path),
         "baseline": cfg.baseline,
         "step": bundle.step,
+        "executor": executor,
         **result.to_json(),
         "sample_efficiency": sample_efficiency(bundle.history.get("evals", []), bundle.step),
     }

@@ -44,6 +44,8 @@ __all__ = [
     "DemoData",
     "behaviour_clone",
     "chunk_targets",
+    "concat_demo_data",
+    "dagger_data",
     "discounted_returns",
     "policy_view",
     "replay_demos",
@@ -111,6 +113,45 @@ class DemoData:
         return len(self.chunks)
 
 
+def concat_demo_data(parts: Sequence[DemoData]) -> DemoData:
+    """One :class:`DemoData` of ``parts`` (same observation keys), rows in order."""
+    keys = set(parts[0].observations)
+    for part in parts[1:]:
+        if set(part.observations) != keys:
+            raise BCError(
+                f"cannot join BC data with keys {sorted(part.observations)} to {sorted(keys)}"
+            )
+    return DemoData(
+        observations={k: np.concatenate([p.observations[k] for p in parts]) for k in keys},
+        chunks=np.concatenate([p.chunks for p in parts]),
+        returns_e=np.concatenate([p.returns_e for p in parts]),
+        returns_i=np.concatenate([p.returns_i for p in parts]),
+        rewards_i=np.concatenate([p.rewards_i for p in parts]),
+        demo_index=np.concatenate([p.demo_index for p in parts]),
+    )
+
+
+def dagger_data(rollouts, normalizer, chunk_size: int, gamma: float, index_offset: int) -> DemoData:
+    """DAgger rollouts (:class:`~evovla_sb3.data.dagger.DaggerRollouts`) as BC rows: the
+    policy's observations, chunks of the expert's labels along each visited trajectory
+    (normalized), and the rollouts' discounted returns for the critics."""
+    chunks, ret_e, ret_i, index = [], [], [], []
+    for j, (start, stop) in enumerate(rollouts.episodes()):
+        labels = normalizer.normalize_action(rollouts.expert_actions[start:stop])
+        chunks.append(chunk_targets(np.clip(labels, -1.0, 1.0), chunk_size))
+        ret_e.append(discounted_returns(rollouts.rewards[start:stop], gamma))
+        ret_i.append(discounted_returns(rollouts.rewards_intrinsic[start:stop], gamma))
+        index.append(np.full(stop - start, index_offset + j))
+    return DemoData(
+        observations=dict(rollouts.observations),
+        chunks=np.concatenate(chunks).astype(np.float32),
+        returns_e=np.concatenate(ret_e).astype(np.float32),
+        returns_i=np.concatenate(ret_i).astype(np.float32),
+        rewards_i=rollouts.rewards_intrinsic.astype(np.float32),
+        demo_index=np.concatenate(index),
+    )
+
+
 def _pose_reader(provider: ObservationPoseProvider, raw_obs: dict):
     def read(i: int, target):
         ee, obj = provider(raw_obs, {}, target)
@@ -127,6 +168,7 @@ def replay_demos(
     shaping=None,
     object_names: Sequence[str] = (),
     progress=None,
+    keys: Sequence[str] = POLICY_BASE_KEYS,
 ) -> DemoData:
     """Replay demonstrations into policy observations, action chunks and returns.
 
@@ -140,6 +182,8 @@ def replay_demos(
             the evovla baseline (adds the shaping keys and ``r_i``), or None (baselines).
         object_names: the task's object names, in ``state`` order (for POE's poses).
         progress: optional ``(rich Progress, task id)`` advanced by one per demo step.
+        keys: the observation keys the policy reads (``proprio`` is normalized): the cameras
+            and proprio by default, ``("proprio", "state")`` for the privileged-state policy.
     """
     if not demos:
         raise BCError("no demonstrations to clone; collect some with `evovla demos collect`")
@@ -152,7 +196,7 @@ def replay_demos(
     chunks, ret_e, ret_i, rew_i, index = [], [], [], [], []
     for demo in demos:
         obs = demo.observations
-        missing = [k for k in POLICY_BASE_KEYS if k not in obs]
+        missing = [k for k in keys if k not in obs]
         if missing:
             raise BCError(
                 f"demo {demo.index} lacks observation key(s) {missing}; collect demos with "
@@ -160,11 +204,11 @@ def replay_demos(
             )
         steps = len(demo.actions)
         a_norm = np.clip(normalizer.normalize_action(demo.actions), -1.0, 1.0).astype(np.float32)
-        rows = {
-            "image": np.asarray(obs["image"][:steps]),
-            "wrist_image": np.asarray(obs["wrist_image"][:steps]),
-            "proprio": normalizer.normalize_proprio(obs["proprio"][:steps]).astype(np.float32),
-        }
+        rows = {k: np.asarray(obs[k][:steps]) for k in keys if k != "proprio"}
+        if "proprio" in keys:
+            rows["proprio"] = normalizer.normalize_proprio(obs["proprio"][:steps]).astype(
+                np.float32
+            )
         r_i = np.zeros(steps)
         if shaping is not None:
             rows.update(_replay_shaping(shaping, demo, a_norm, frames, poses, r_i, progress))

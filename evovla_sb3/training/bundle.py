@@ -325,7 +325,15 @@ def clean_partial(checkpoints: str | Path) -> list[Path]:
 
 
 # the config fields that change what the policy sees or how it is built
-SHAPE_FIELDS = ("task", "baseline", "image_size", "backbone", "features_dim", "ablations")
+SHAPE_FIELDS = (
+    "task",
+    "baseline",
+    "image_size",
+    "backbone",
+    "features_dim",
+    "ablations",
+    "privileged",
+)
 
 
 #: the fields that fix the policy's architecture (its observation keys and sizes)

@@ -104,9 +104,29 @@ class TrainConfig:
         bc_epochs: behaviour-cloning epochs, int >= 0 (0 skips BC).
         bc_shift: random-shift augmentation of the camera images during BC, px, int in [0, 16]
             (0, the default: none; measured at 4 px on Stack with 20 demos, docs/training.md).
+        bc_lr: Adam learning rate of behaviour cloning (and of its DAgger refits), (0, 1).
+        dagger_rounds: DAgger rounds after BC, int >= 0 (0: BC on the demos alone). Each round
+            rolls the policy out (mixed with the scripted expert), labels every visited state
+            with the expert's action (:mod:`evovla_sb3.data.dagger`) and refits BC on the
+            demos plus every round so far.
+        dagger_episodes: episodes rolled out per DAgger round, int >= 1.
+        dagger_beta: share of the expert's actions executed in round 1, in [0, 1].
+        dagger_beta_decay: factor on that share per later round, in [0, 1].
+        dagger_epochs: BC epochs over the aggregate after each round, int >= 1.
+        dagger_noise: DART noise std on the executed translation/rotation during DAgger
+            rollouts (normalized action units), in [0, 1].
+        privileged: the privileged-state diagnostic (and fast research mode): the policy sees
+            ``proprio`` + the object poses ``state`` through MLPs, no cameras
+            (``allow_privileged=True``); baselines ``bc_ppo`` and ``ppo`` only (the shaping's
+            scorer needs pixels).
         bc_log_std: Gaussian log-std set after BC, in [-5, 1] (DESIGN: about -2).
         critic_warmup_epochs: value-head regression epochs after BC, int >= 0.
         eval_episodes: final evaluation episodes, int >= 1 (held-out seeds).
+        bc_eval_episodes: episodes of the BC-only evaluation before PPO, int >= 1 (the final
+            evaluation's held-out seeds, so BC-only and final SR compare episode by episode).
+        executor: how evaluations execute the action chunk: ``"first"`` (its first action, the
+            one PPO's Gaussian is over) or ``"ensemble"`` (temporal ensembling, ACT; see
+            :mod:`evovla_sb3.evaluation.executors`). PPO's rollouts always act with the first.
         eval_every: PPO steps between periodic evaluations, int >= 0 (0: only at the end).
         periodic_eval_episodes: episodes per periodic evaluation, int >= 1.
         checkpoint_every: PPO steps between checkpoint bundles, int >= 0 (0: only at the end).
@@ -135,9 +155,19 @@ class TrainConfig:
     calibrate_epochs: int = 6
     bc_epochs: int = 20
     bc_shift: int = 0
+    bc_lr: float = 1e-3
+    dagger_rounds: int = 0
+    dagger_episodes: int = 12
+    dagger_beta: float = 0.5
+    dagger_beta_decay: float = 0.5
+    dagger_epochs: int = 10
+    dagger_noise: float = 0.0
+    privileged: bool = False
     bc_log_std: float = -2.0
     critic_warmup_epochs: int = 3
     eval_episodes: int = 50
+    bc_eval_episodes: int = 50
+    executor: str = "first"
     eval_every: int = 4096
     periodic_eval_episodes: int = 4
     checkpoint_every: int = 4096
@@ -164,12 +194,24 @@ _INTS = {
     "bc_epochs": (0, None),
     "bc_shift": (0, 16),
     "critic_warmup_epochs": (0, None),
+    "dagger_rounds": (0, None),
+    "dagger_episodes": (1, None),
+    "dagger_epochs": (1, None),
     "eval_episodes": (1, None),
+    "bc_eval_episodes": (1, None),
     "eval_every": (0, None),
     "periodic_eval_episodes": (1, None),
     "checkpoint_every": (0, None),
     "near_miss_episodes": (0, None),
     "features_dim": (8, 4096),
+}
+
+
+_REALS = {
+    "bc_lr": (0, 1, False, False),
+    "dagger_beta": (0, 1, True, True),
+    "dagger_beta_decay": (0, 1, True, True),
+    "dagger_noise": (0, 1, True, True),
 }
 
 
@@ -233,6 +275,12 @@ def config_from_dict(data: dict, source: str | None = None) -> TrainConfig:
             out[key] = _check_int(value, key, *_INTS[key], source)
         elif key == "bc_log_std":
             out[key] = _check_real(value, key, (-5, 1, True, True), source)
+        elif key in _REALS:
+            out[key] = _check_real(value, key, _REALS[key], source)
+        elif key == "privileged":
+            if not isinstance(value, bool):
+                raise ConfigError(f"{_where(source, key)} = {value!r} must be true or false")
+            out[key] = value
         elif key == "ppo":
             out[key] = _ppo(value, source)
         elif key == "task":
@@ -264,11 +312,24 @@ def config_from_dict(data: dict, source: str | None = None) -> TrainConfig:
                     f"{_where(source, key)} = {value!r} must be a folder path (or left out)"
                 )
             out[key] = value
+        elif key == "executor":
+            from evovla_sb3.evaluation.executors import EXECUTORS
+
+            if value not in EXECUTORS:
+                raise ConfigError(
+                    f"{_where(source, key)} = {value!r}; choose one of {', '.join(EXECUTORS)}"
+                )
+            out[key] = value
         elif key in ("backbone", "device"):
             if not isinstance(value, str) or not value:
                 raise ConfigError(f"{_where(source, key)} = {value!r} must be a non-empty string")
             out[key] = value
     cfg = TrainConfig(**out)
+    if cfg.privileged and cfg.baseline == "evovla":
+        raise ConfigError(
+            f"{_where(source, 'privileged')} = true needs baseline 'bc_ppo' or 'ppo': the "
+            "evovla shaping scores camera images, which the privileged-state policy has none of"
+        )
     if cfg.ablations and cfg.baseline != "evovla":
         raise ConfigError(
             f"{_where(source, 'ablations')} apply to baseline 'evovla' only (got baseline "

@@ -62,17 +62,22 @@ def make_policy_env(
     stats: dict,
     max_episode_steps: int | None = None,
     source: EnvSource | None = None,
+    privileged: bool = False,
 ):
     """One env as the policy sees it: pixels + normalized proprio, normalized actions.
 
     ``max_episode_steps`` overrides the task's episode cap (None keeps it); ``source`` replaces
-    the simulator.
+    the simulator; ``privileged`` gives the policy the object poses (``state``) instead of the
+    cameras (the privileged-state diagnostic, TrainConfig.privileged).
     """
     if source is not None:
+        if privileged:
+            raise ValueError("a privileged-state policy runs in the simulator only (no source)")
         env = source.make_env(max_episode_steps)
     else:
         cap = {} if max_episode_steps is None else {"max_episode_steps": int(max_episode_steps)}
-        env = make_env(task, obs_mode="pixels", image_size=image_size, **cap)
+        mode = "state" if privileged else "pixels"
+        env = make_env(task, obs_mode=mode, image_size=image_size, **cap)
     return NormalizeAction(NormalizeProprio(env, stats=stats), stats=stats)
 
 
@@ -95,10 +100,12 @@ def make_venv(
     dictionary=None,
     max_episode_steps: int | None = None,
     source: EnvSource | None = None,
+    privileged: bool = False,
 ):
     """``n_envs`` policy envs in a DummyVecEnv (+ VecEvoVLAReward with shaping) + VecMonitor."""
     venv = DummyVecEnv(
-        [lambda: make_policy_env(task, image_size, stats, max_episode_steps, source)] * n_envs
+        [lambda: make_policy_env(task, image_size, stats, max_episode_steps, source, privileged)]
+        * n_envs
     )
     if shaping_config is not None:
         from evovla_sb3.wrappers.vec import VecEvoVLAReward

@@ -66,6 +66,9 @@ __all__ = ["DEVICES", "TrainInputError", "cache_root", "prepare", "run_training"
 DEVICES = ("cpu", "cuda", "auto")
 CHUNK_SIZE = 8  # DESIGN section 6 / paper Table 7
 KEEP_BUNDLES = 3  # periodic bundles kept in out/checkpoints (the oldest are deleted)
+#: DAgger rollouts reset from seed + DAGGER_SEED_OFFSET + round * DAGGER_ROUND_SEEDS + i: apart
+#: from the demos (seed + i), the training envs (TRAIN_SEED_OFFSET) and evaluation (1,000,000)
+DAGGER_SEED_OFFSET, DAGGER_ROUND_SEEDS = 200_000, 10_000
 
 
 class TrainInputError(EvoVLAError, ValueError):
@@ -139,7 +142,11 @@ def _demo_key(config: TrainConfig, scene_edits: tuple = ()) -> str:
     if config.demos_dir is not None:
         digest = hashlib.sha1(str(Path(config.demos_dir).resolve()).encode()).hexdigest()[:10]
         return f"custom-{digest}"
-    key = f"demos-n{config.demos}-s{config.seed}-px{config.image_size}"
+    from evovla_sb3.data.demos import envs_fingerprint
+
+    # the simulator's fingerprint is part of the key: changed tasks or experts never reuse
+    # stale demos, dictionaries or evaluators
+    key = f"demos-n{config.demos}-s{config.seed}-px{config.image_size}-env{envs_fingerprint()}"
     if scene_edits:
         scene = "; ".join(repr(edit) for edit in scene_edits)
         key += f"-scene{hashlib.sha1(scene.encode()).hexdigest()[:8]}"
@@ -298,12 +305,13 @@ class _Run:
                 self.prepared.dictionary,
                 cfg.max_episode_steps,
                 self.source,
+                cfg.privileged,
             )
         train_shaping = shaping_of(self.venv)
         if train_shaping is not None:  # the eval shaping starts from the training weights
             copy_shaping_weights(train_shaping, shaping_of(self.eval_venv))
         probe = None
-        if self.shaping_config is None:
+        if self.shaping_config is None and not self.config.privileged:
             probe = (self.prepared.evaluator, self.prepared.dictionary, SARConfig())
         own = self.progress is None
         progress = _progress(self.console, TextColumn("SR {task.fields[sr]}")) if own else None
@@ -325,6 +333,8 @@ class _Run:
                 self.prepared.stage_map,
                 probe=probe,
                 on_episode=tick,
+                executor=self.config.executor,
+                score=not self.config.privileged,
             )
         finally:
             if own:
@@ -348,6 +358,19 @@ def _check_same_policy(bundle: Bundle, config: TrainConfig) -> None:
         )
 
 
+def policy_kwargs_for(config: TrainConfig) -> dict:
+    """EvoVLAPolicy's arguments for ``config``: the pixel policy, or the privileged-state MLP
+    (wider vector encoders and a 2 x 512 actor trunk: it must resolve millimetres)."""
+    kwargs = dict(backbone=config.backbone, chunk_size=CHUNK_SIZE, features_dim=config.features_dim)
+    if config.privileged:
+        kwargs.update(
+            allow_privileged=True,
+            features_extractor_kwargs=dict(vector_dim=256),
+            net_arch=dict(pi=[512, 512], vf=[256]),
+        )
+    return kwargs
+
+
 def _build_model(config: TrainConfig, venv, out: Path):
     from stable_baselines3 import PPO
 
@@ -361,9 +384,7 @@ def _build_model(config: TrainConfig, venv, out: Path):
         seed=config.seed,
         device=config.device,
         tensorboard_log=str(out / "tb"),
-        policy_kwargs=dict(
-            backbone=config.backbone, chunk_size=CHUNK_SIZE, features_dim=config.features_dim
-        ),
+        policy_kwargs=policy_kwargs_for(config),
         verbose=0,
     )
     if config.baseline == "evovla":
@@ -406,6 +427,7 @@ def _warm_start(run: _Run, console: Console) -> None:
             replay_shaping,
             cls.object_names,
             (progress, replay_bar),
+            keys=("proprio", "state") if config.privileged else bc.POLICY_BASE_KEYS,
         )
         if replay_shaping is not None:  # the world models and memory keep what they learned
             copy_shaping_weights(replay_shaping, shaping_of(run.venv))
@@ -418,7 +440,10 @@ def _warm_start(run: _Run, console: Console) -> None:
             seed=config.seed,
             progress=(progress, bc_bar),
             shift=config.bc_shift,
+            lr=config.bc_lr,
         )
+        demo_rows = len(data)
+        data, dagger = _dagger(run, data, progress)
     bc.set_log_std(policy, config.bc_log_std)
     critic = bc.warm_up_critics(
         policy,
@@ -428,8 +453,89 @@ def _warm_start(run: _Run, console: Console) -> None:
         seed=config.seed,
     )
     run.history["bc"].update(
-        samples=len(data), l1_before=before, losses=losses, critic=critic, demos=len(demos)
+        samples=len(data),
+        demo_samples=demo_rows,
+        l1_before=before,
+        losses=losses,
+        critic=critic,
+        demos=len(demos),
+        dagger=dagger,
     )
+
+
+def _dagger(run: _Run, data, progress) -> tuple[object, list[dict]]:
+    """DAgger rounds after BC (TrainConfig.dagger_*): roll out, label, aggregate, refit.
+
+    Returns the aggregated BC data and one summary per round (rollout SR, expert share, rows,
+    the BC loss after the refit). Each round's seeds, executed actions and expert labels are
+    written to ``out/dagger/round_<k>.npz`` (BC's own folder; no images, no ground truth).
+    """
+    from evovla_sb3.data.dagger import ExpertLabeller, beta_schedule, collect_dagger
+    from evovla_sb3.data.stats import Normalizer
+    from evovla_sb3.training import bc
+
+    config, model = run.config, run.model
+    if config.dagger_rounds == 0:
+        return data, []
+    normalizer = Normalizer(run.stats)
+    labeller = ExpertLabeller(run.venv)
+    summaries, parts = [], [data]
+    offset = int(data.demo_index.max()) + 1 if len(data) else 0
+
+    def policy_fn(obs):
+        return model.predict(obs, deterministic=True)[0]
+
+    for r in range(1, config.dagger_rounds + 1):
+        beta = beta_schedule(config.dagger_beta, config.dagger_beta_decay, r)
+        bar = progress.add_task(
+            f"DAgger {r} (episodes, expert {beta:.2f})", total=config.dagger_episodes
+        )
+        rollouts = collect_dagger(
+            run.venv,
+            labeller,
+            policy_fn,
+            config.dagger_episodes,
+            beta,
+            seed=config.seed + DAGGER_SEED_OFFSET + r * DAGGER_ROUND_SEEDS,
+            to_env=normalizer.normalize_action,
+            from_env=normalizer.unnormalize_action,
+            noise=config.dagger_noise,
+            progress=(progress, bar),
+        )
+        rollouts.save(run.out / "dagger" / f"round_{r}.npz")
+        rows = bc.dagger_data(
+            rollouts, normalizer, model.policy.chunk_size, config.ppo.gamma, offset
+        )
+        offset += config.dagger_episodes
+        parts.append(rows)
+        data = bc.concat_demo_data(parts)
+        fit_bar = progress.add_task(
+            f"DAgger {r} BC (minibatches)", total=-(-len(data) // 64) * config.dagger_epochs
+        )
+        losses = bc.behaviour_clone(
+            model.policy,
+            data,
+            config.dagger_epochs,
+            seed=config.seed + r,
+            progress=(progress, fit_bar),
+            shift=config.bc_shift,
+            lr=config.bc_lr,
+        )
+        summaries.append(
+            {
+                "round": r,
+                "beta": beta,
+                "episodes": config.dagger_episodes,
+                "rollout_success_rate": float(rollouts.successes.mean()),
+                "expert_share": float(rollouts.expert_acted.mean()),
+                "rows": len(rows),
+                "total_rows": len(data),
+                "loss": losses[-1] if losses else None,
+            }
+        )
+    # PPO's first reset must come from the training seeds again
+    run.venv.seed(config.seed + TRAIN_SEED_OFFSET)
+    return data, summaries
 
 
 def run_training(
@@ -493,6 +599,7 @@ def run_training(
         prepared.dictionary,
         config.max_episode_steps,
         source,
+        config.privileged,
     )
     try:
         if bundle is not None:
@@ -513,8 +620,11 @@ def run_training(
                 _warm_start(run, console)
             phases["bc"] += time.perf_counter() - t0
             t0 = time.perf_counter()
-            label = "BC only" if config.baseline != "ppo" else "initial"
-            first = run.evaluate(config.periodic_eval_episodes, label)
+            warm = config.baseline != "ppo" and config.bc_epochs > 0
+            label = "BC only" if warm else "initial"
+            first = run.evaluate(
+                config.bc_eval_episodes if warm else config.periodic_eval_episodes, label
+            )
             phases["eval"] += time.perf_counter() - t0
             history["evals"].append(first)
             if config.baseline != "ppo" and config.bc_epochs > 0:
@@ -522,7 +632,17 @@ def run_training(
             run.checkpoint()
         _learn(run, bundle is not None)
         t0 = time.perf_counter()
-        final = run.evaluate(config.eval_episodes, "final")
+        bc_only = history["bc"].get("bc_only")
+        if (
+            run.model.num_timesteps == 0
+            and bc_only is not None
+            and bc_only["episodes"] == config.eval_episodes
+        ):
+            # no PPO step was taken: the BC-only evaluation already ran this policy on the
+            # final evaluation's seeds
+            final = {**bc_only, "label": "final"}
+        else:
+            final = run.evaluate(config.eval_episodes, "final")
         phases["eval"] += time.perf_counter() - t0
         history["final"] = final
         history["resumed"] = bool(history.get("resumed")) or bundle is not None

@@ -70,6 +70,7 @@ def build_report(history: dict, final: dict, config: dict, step: int, extra: dic
             "success_rate_ci95": list(wilson(int(sum(bc_only["successes"])), n)),
             "episodes": n,
             "hr": bc_only.get("hr"),
+            "stage_progress": bc_only.get("stage_progress"),
         }
     return {
         "task": config["task"],

@@ -174,7 +174,15 @@ class BlockBridgeEnv(DiscoverseEnv):
             return bool(centred and ph.opening > move.width + 0.015)
 
         name = f"{move.obj}/recentre"
-        state = ExpertState(name, target, lambda ph, steps: pre_open, tol=0.002)
+        state = ExpertState(
+            name,
+            target,
+            lambda ph, steps: pre_open,
+            tol=0.002,
+            move=move.obj,
+            fallback=f"{move.obj}/approach",
+            valid=lambda ph, mem: bool(np.hypot(*(ph.tcp - move.grasp_point(ph))[:2]) < 0.03),
+        )
         return state, Stage(name, done, work=False)
 
     def _hover_at_arch(self, name: str, yaw: float, bars_placed: bool) -> tuple[ExpertState, Stage]:
@@ -200,6 +208,9 @@ class BlockBridgeEnv(DiscoverseEnv):
             either = lambda ph, pred=stage.predicate: pred(ph) or self._success()  # noqa: E731
             script[i] = (state, Stage(stage.name, either))
         return script
+
+    def expert_moves(self) -> list[PickPlace]:
+        return self._moves()
 
     def ground_truth_stages(self) -> list[Stage]:
         return [stage for _, stage in self._script()]

@@ -30,7 +30,7 @@ import numpy as np
 
 from evovla_sb3.envs.arm import FINGER_STROKE
 from evovla_sb3.envs.base import DiscoverseEnv
-from evovla_sb3.envs.expert import RAMP_STEPS, ExpertState, opening_command
+from evovla_sb3.envs.expert import ExpertState, grip_reached, grip_toward
 from evovla_sb3.envs.ground_truth import Stage
 from evovla_sb3.envs.physics import Physics
 from evovla_sb3.envs.pick_place import PickPlace
@@ -63,6 +63,7 @@ DROP_CLEARANCE = 0.01  # m, jujube bottom above the rim at release
 CLEARANCE = 0.03  # m, gripper clearance of the rise stages (= the success clearance)
 FULL_OPEN = 2 * FINGER_STROKE  # m, pad opening the cup/open state ramps to (0.08)
 WIDE_OPEN = 0.075  # m, opening that completes cup/open: late in its ramp, above success's 0.05
+OPEN_RATE = 0.0045  # m per step the fingers open in cup/open (48 -> 80 mm in ~7 steps)
 XY_TOL = 0.02  # m, cup-to-plate success tolerance
 COLOURS = {"jujube": "0.55 0.12 0.08 1", "cup": "0.92 0.92 0.88 1", "plate": "0.55 0.70 0.85 1"}
 
@@ -160,6 +161,7 @@ class JujubeCupEnv(DiscoverseEnv):
             above_rim,
             grasp_offset=(0.0, 0.0, JUJUBE_GRASP_DZ),
             lift_height=0.10,
+            achieved_fn=jujube_in_cup,
         )
 
     def _cup_move(self) -> PickPlace:
@@ -176,6 +178,9 @@ class JujubeCupEnv(DiscoverseEnv):
             place_tol=XY_TOL,
             final=True,
         )
+
+    def expert_moves(self) -> list[PickPlace]:
+        return [self._jujube_move(), self._cup_move()]
 
     def ground_truth_stages(self) -> list[Stage]:
         jujube, cup = self._jujube_move(), self._cup_move()
@@ -218,13 +223,11 @@ class JujubeCupEnv(DiscoverseEnv):
         open_wide = ExpertState(
             "cup/open",
             lambda ph, mem: (mem["cup/open"], 0.0),
-            lambda ph, steps: opening_command(
-                HANDLE_THICK
-                + 0.03
-                + min(1.0, steps / RAMP_STEPS) * (FULL_OPEN - HANDLE_THICK - 0.03)
-            ),
-            done_when="dwell",
+            grip_toward(FULL_OPEN, rate=OPEN_RATE),
+            done_when="hold",
+            extra_done=grip_reached(FULL_OPEN),
             on_enter=remember,
+            move="cup",
         )
         return [*self._jujube_move().expert_states(), *cup[:8], open_wide, cup[8]]
 

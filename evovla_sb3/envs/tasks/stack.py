@@ -67,6 +67,9 @@ class StackEnv(DiscoverseEnv):
             PickPlace(top, CUBE, on(middle), final=True),
         ]
 
+    def expert_moves(self):
+        return self._moves()
+
     def ground_truth_stages(self):
         return [stage for move in self._moves() for stage in move.stages()]
 
