@@ -28,6 +28,7 @@ TINY_TRAIN = {
     "bc_epochs": 2,
     "critic_warmup_epochs": 1,
     "eval_episodes": 2,
+    "bc_eval_episodes": 2,
     "eval_every": 32,
     "periodic_eval_episodes": 2,
     "checkpoint_every": 32,

@@ -15,6 +15,7 @@ from evovla_sb3.data.augment import random_shift
 from evovla_sb3.data.demos import Demo
 from evovla_sb3.data.stats import NormalizeAction, Normalizer, load_task_stats
 from evovla_sb3.envs import make_env, task_class
+from evovla_sb3.envs.base import PROPRIO_DIM
 from evovla_sb3.policies import EvoVLAPolicy
 from evovla_sb3.rewards.shaping import EvoVLAShaping, ShapingConfig
 from evovla_sb3.stages.pipeline import load_shipped_dictionary
@@ -38,7 +39,7 @@ def fake_demo(index: int, steps: int, seed: int) -> Demo:
     state = np.tile(np.array([0.1, 0, 0.05, 1, 0, 0, 0], np.float32), (n, 3))
     # proprio inside the demos' range: uniform in normalized units, with a ramp in joint 0 (the
     # signal BC can regress the actions on), mapped back to raw units
-    z = rng.uniform(-0.3, 0.3, (n, 14))
+    z = rng.uniform(-0.3, 0.3, (n, PROPRIO_DIM))
     z[:, 0] = np.linspace(-0.9, 0.9, n)
     proprio = Normalizer.for_task("stack").unnormalize_proprio(z).astype(np.float32)
     rewards = np.zeros(steps)
@@ -135,7 +136,7 @@ def policy_for(data) -> EvoVLAPolicy:
     space = {
         "image": spaces.Box(0, 255, obs["image"].shape[1:], np.uint8),
         "wrist_image": spaces.Box(0, 255, obs["wrist_image"].shape[1:], np.uint8),
-        "proprio": spaces.Box(-np.inf, np.inf, (14,), np.float32),
+        "proprio": spaces.Box(-np.inf, np.inf, (PROPRIO_DIM,), np.float32),
     }
     th.manual_seed(0)
     return EvoVLAPolicy(

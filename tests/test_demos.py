@@ -19,7 +19,6 @@ import pytest
 from rich.console import Console
 from typer.testing import CliRunner
 
-from evovla_sb3.envs.base import PROPRIO_DIM
 from evovla_sb3.cli import app
 from evovla_sb3.data.collect import EPISODES_DIR, collect_demos
 from evovla_sb3.data.demos import (
@@ -32,6 +31,7 @@ from evovla_sb3.data.demos import (
     read_manifest,
     video_path,
 )
+from evovla_sb3.envs.base import PROPRIO_DIM
 
 TASK, EPISODES, SEED, SIZE = "stack", 3, 3, 32
 pytestmark = pytest.mark.filterwarnings("ignore::UserWarning:minari.*")

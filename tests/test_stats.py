@@ -14,7 +14,6 @@ from conftest import ALL_TASKS
 from rich.console import Console
 from typer.testing import CliRunner
 
-from evovla_sb3.envs.base import PROPRIO_DIM
 from evovla_sb3.cli import app
 from evovla_sb3.data import stats as stats_mod
 from evovla_sb3.data.collect import collect_demos
@@ -29,6 +28,7 @@ from evovla_sb3.data.stats import (
     load_task_stats,
     save_stats,
 )
+from evovla_sb3.envs.base import PROPRIO_DIM
 from evovla_sb3.envs.expert import ScriptedExpert
 from evovla_sb3.errors import UnknownTaskError
 

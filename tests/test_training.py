@@ -38,6 +38,12 @@ from evovla_sb3.training.report import new_history, sample_efficiency
         ({"max_episode_steps": 2}, r"max_episode_steps = 2 is out of range"),
         ({"demos_dir": ""}, r"demos_dir = '' must be a folder path"),
         ({"baseline": "ppo", "ablations": ["no_memory"]}, "apply to baseline 'evovla' only"),
+        ({"privileged": True}, "privileged = true needs baseline 'bc_ppo' or 'ppo'"),
+        ({"privileged": 1}, "privileged = 1 must be true or false"),
+        ({"executor": "mean"}, "executor = 'mean'; choose one of first, ensemble"),
+        ({"dagger_beta": 1.5}, r"dagger_beta = 1.5 is out of range: must be in \[0, 1\]"),
+        ({"dagger_episodes": 0}, r"dagger_episodes = 0 is out of range: must be >= 1"),
+        ({"bc_lr": 0}, r"bc_lr = 0 is out of range"),
     ],
 )
 def test_config_errors_name_the_file_and_key(tmp_path, data, match):
@@ -206,3 +212,44 @@ def test_trainconfig_defaults_are_the_documented_main_job():
     cfg = TrainConfig()
     assert cfg.task == "stack" and cfg.baseline == "evovla" and cfg.image_size == 64
     assert config_from_dict(cfg.to_dict()) == cfg
+
+
+def test_demo_cache_key_carries_the_simulator_fingerprint():
+    from evovla_sb3.data.demos import envs_fingerprint
+    from evovla_sb3.training.pipeline import _demo_key
+
+    key = _demo_key(TrainConfig())
+    assert key.endswith(f"-env{envs_fingerprint()}")  # changed envs never reuse stale demos
+
+
+def test_privileged_dagger_run_end_to_end(tmp_path):
+    """The privileged-state policy through the same `evovla train` path, with a DAgger round:
+    rollouts recorded (labels apart from executed actions), a bundle that evaluates with
+    either executor."""
+    from conftest import TINY_TRAIN
+
+    from evovla_sb3.evaluation.checkpoint import EVAL_SEED_OFFSET, evaluate_bundle
+    from evovla_sb3.training.pipeline import run_training
+
+    cfg = config_from_dict(
+        {
+            **TINY_TRAIN,
+            "baseline": "bc_ppo",
+            "privileged": True,
+            "total_steps": 0,
+            "dagger_rounds": 1,
+            "dagger_episodes": 2,
+            "dagger_epochs": 1,
+        }
+    )
+    report = run_training(cfg, tmp_path / "run", cache=tmp_path / "cache")
+    (summary,) = report["bc"]["dagger"]
+    assert summary["round"] == 1 and summary["episodes"] == 2
+    assert report["bc"]["samples"] == report["bc"]["demo_samples"] + summary["rows"]
+    saved = np.load(tmp_path / "run" / "dagger" / "round_1.npz")
+    assert saved["actions"].shape == saved["expert_actions"].shape == (summary["rows"], 7)
+    assert report["final"]["hr"] is None  # no camera: HR is undefined, not 0
+    seed = cfg.seed + EVAL_SEED_OFFSET
+    for executor in ("first", "ensemble"):
+        out, _ = evaluate_bundle(tmp_path / "run" / "final", "stack", 2, seed, executor=executor)
+        assert out["executor"] == executor and out["episodes"] == 2

@@ -48,8 +48,13 @@ class RobotObservation:
     Attributes:
         images: camera frames by name (``image``: third person, ``wrist_image``, and
             ``tag_image`` when a tag camera is attached), ``(H, W, 3)`` uint8.
-        proprio: our tasks' 14-D proprioception (6 joints, finger opening, TCP position and
-            wxyz quaternion) for the policy.
+        proprio: our tasks' 28-D proprioception for the policy
+            (:data:`~evovla_sb3.envs.base.PROPRIO_LAYOUT`): 6 joint angles, finger opening, TCP
+            position and wxyz quaternion (the first 14), then 6 joint velocities, the
+            opening's velocity, the TCP's linear and angular velocity (base frame) and the
+            summed gripper force (N, negative squeezing). A robot adapter must supply all 28;
+            one whose gripper reports no force can only run policies trained with that entry
+            held at 0.
         ee_position: TCP position in the base frame, m.
         ee_quaternion: TCP wxyz orientation in the base frame.
         joint_positions, joint_velocities: arm joints, rad and rad/s.

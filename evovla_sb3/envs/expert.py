@@ -9,9 +9,10 @@ The expert is built to be *learnable*: its action is a function of what a policy
 (``proprio``: joint angles and velocities, finger opening and its velocity, TCP pose and twist,
 gripper force; plus the object poses), as far as physics allows (DESIGN.md section 3):
 
-* moves follow a distance-keyed profile (``GAIN`` of the remaining distance per step, capped at
-  the state's speed), so the speed at any point is a function of where the TCP is, and short
-  moves still take about ``MIN_STATE_STEPS`` steps, with no idle dwell at the target;
+* moves follow an error-keyed profile (``GAIN`` of the remaining error per step, capped at the
+  state's speed; translation and rotation on one line so they end together), so the speed at
+  any point is a function of where the TCP is, and short moves still take about
+  ``MIN_STATE_STEPS`` steps, with no idle dwell at the target;
 * gripper states move the finger target at ``GRIP_RATE`` per step from the target *measured*
   now (the opening plus the finger force over the servo gain), and end on measured quantities
   (the opening reached, the grip force reached), never on a step counter;
@@ -305,19 +306,22 @@ class ScriptedExpert:
             return action
         self.steps += 1
         action = np.empty(7)
-        # the profile is keyed to the remaining distance (observable), not to the time in the
-        # state: GAIN of it per step, at least MIN_STEP, capped at the state's speed; the whole
-        # vector is scaled, so the TCP moves on straight lines
-        delta = pos - phys.tcp
-        dist = float(np.linalg.norm(delta))
-        if dist > 1e-9:
-            cap = state.speed * self._speed * MAX_TRANSLATION
-            step = min(cap, max(GAIN * dist, min(MIN_STEP, dist)))
-            action[:3] = delta * (step / dist) / MAX_TRANSLATION
-        else:
-            action[:3] = 0.0
-        action[3:6] = np.clip(
-            rotation_error(yaw_down(yaw), phys.arm.tcp_mat) / MAX_ROTATION, -1.0, 1.0
+        # the profile is keyed to the remaining error (observable), not to the time in the
+        # state: translation and rotation, each in units of its per-step limit, move along one
+        # straight line in that 6-D space (so they end together), GAIN of the remaining error
+        # per step, at least MIN_STEP, capped at the state's speed
+        error = np.concatenate(
+            [
+                (pos - phys.tcp) / MAX_TRANSLATION,
+                rotation_error(yaw_down(yaw), phys.arm.tcp_mat) / MAX_ROTATION,
+            ]
         )
+        remaining = max(float(np.linalg.norm(error[:3])), float(np.linalg.norm(error[3:])))
+        if remaining > 1e-9:
+            cap = state.speed * self._speed
+            step = min(cap, max(GAIN * remaining, min(MIN_STEP / MAX_TRANSLATION, remaining)))
+            action[:6] = error * (step / remaining)
+        else:
+            action[:6] = 0.0
         action[6] = state.grip(phys, self.steps)
         return action

@@ -113,13 +113,21 @@ class PickPlace:
     def prefix(self) -> str:
         return self.name or self.obj
 
+    def near_place(self, phys: Physics) -> bool:
+        """The object is near its place (twice the place tolerance in xy, 1 cm in z)."""
+        delta = phys.pos(self.obj) - self.place(phys)
+        return bool(np.hypot(delta[0], delta[1]) < 2 * self.place_tol and abs(delta[2]) < 0.01)
+
+    def over_place(self, phys: Physics) -> bool:
+        """The object is over its place: near it in xy, at most 1 cm above it."""
+        delta = phys.pos(self.obj) - self.place(phys)
+        return bool(np.hypot(delta[0], delta[1]) < 2 * self.place_tol and delta[2] < 0.01)
+
     def achieved(self, phys: Physics) -> bool:
         """The move's result stands: the object is (still) placed and not in the hand."""
         if self.achieved_fn is not None:
             return bool(self.achieved_fn(phys))
-        delta = phys.pos(self.obj) - self.place(phys)
-        near = np.hypot(delta[0], delta[1]) < 2 * self.place_tol and abs(delta[2]) < 0.01
-        return bool(near) and not phys.grasped(self.obj)
+        return self.near_place(phys) and not phys.grasped(self.obj)
 
     # -- geometry ------------------------------------------------------------------------------
     def grasp_point(self, phys: Physics) -> np.ndarray:
@@ -201,8 +209,10 @@ class PickPlace:
         """The nine expert states aligned with :meth:`stages`.
 
         Grippers move by :func:`~evovla_sb3.envs.expert.grip_toward` and end on the measured
-        finger target or force; lift, carry and lower need the object in hand and close and
-        secure the TCP at the object, else the expert goes back to this move's approach.
+        finger target or force. Each state's precondition sends the expert back to this move's
+        approach when it fails: descend needs the TCP over the object, close and secure the TCP
+        at it, lift, carry and lower the object in hand, release the object at its place, rise
+        the move achieved (placed, out of the hand).
         """
         p = prefix or self.prefix
         w, gy, py = self.width, self.grasp_yaw, self._place_yaw
@@ -336,6 +346,8 @@ class PickPlace:
                     released(ph, mem) and not any(ph.pads_touching(self.obj))
                 ),
                 on_enter=remember_hold(py),
+                # let go only over the object's place (it may drop below it: the jujube)
+                valid=lambda ph, mem: self.over_place(ph) or self.achieved(ph),
             ),
             ExpertState(
                 f"{p}/rise",
@@ -346,6 +358,7 @@ class PickPlace:
                 tol=0.006,
                 on_enter=rise_enter,
                 speed=self.rise_speed,
+                valid=lambda ph, mem: self.achieved(ph),
             ),
         ]
         for state in states[1:]:

@@ -113,6 +113,14 @@ class DemoData:
         return len(self.chunks)
 
 
+def privileged_state(state: np.ndarray, proprio: np.ndarray) -> np.ndarray:
+    """``state`` rows as the privileged policy sees them
+    (:meth:`~evovla_sb3.training.envs.RelativePoses.transform`)."""
+    from evovla_sb3.training.envs import RelativePoses
+
+    return RelativePoses.transform(state, proprio)
+
+
 def concat_demo_data(parts: Sequence[DemoData]) -> DemoData:
     """One :class:`DemoData` of ``parts`` (same observation keys), rows in order."""
     keys = set(parts[0].observations)
@@ -204,7 +212,9 @@ def replay_demos(
             )
         steps = len(demo.actions)
         a_norm = np.clip(normalizer.normalize_action(demo.actions), -1.0, 1.0).astype(np.float32)
-        rows = {k: np.asarray(obs[k][:steps]) for k in keys if k != "proprio"}
+        rows = {k: np.asarray(obs[k][:steps]) for k in keys if k not in ("proprio", "state")}
+        if "state" in keys:  # the privileged-state policy: poses + offsets from the TCP
+            rows["state"] = privileged_state(obs["state"][:steps], obs["proprio"][:steps])
         if "proprio" in keys:
             rows["proprio"] = normalizer.normalize_proprio(obs["proprio"][:steps]).astype(
                 np.float32

@@ -19,6 +19,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import gymnasium as gym
+import numpy as np
 from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
 
 from evovla_sb3.data.stats import NormalizeAction, NormalizeProprio
@@ -56,6 +57,47 @@ class EnvSource:
     scene_edits: tuple = ()
 
 
+class RelativePoses(gym.ObservationWrapper):
+    """The privileged ``state`` in decimetres: object positions about the workspace centre, their
+    quaternions, then each object's position relative to the TCP.
+
+    For the privileged-state policy: an MLP resolves "2 mm left of the cube" far better from a
+    difference it is given than from two absolute positions it must subtract (measured on Stack,
+    docs/training.md). Reads the raw ``proprio`` (TCP at ``[7:10]``), so it wraps the env before
+    :class:`~evovla_sb3.data.stats.NormalizeProprio`.
+    """
+
+    SCALE = 10.0  # m -> dm: offsets of a few cm become inputs of order 0.1-1
+    ORIGIN = np.array([0.33, 0.0, 0.0], np.float32)  # m, centre of the tasks' workspace
+
+    def __init__(self, env: gym.Env):
+        super().__init__(env)
+        space = env.observation_space["state"]
+        n = space.shape[0] // 7
+        self._n = n
+        low = np.concatenate([space.low, np.full(3 * n, -np.inf, np.float32)])
+        high = np.concatenate([space.high, np.full(3 * n, np.inf, np.float32)])
+        spaces_ = dict(env.observation_space.spaces)
+        spaces_["state"] = gym.spaces.Box(low, high, dtype=np.float32)
+        self.observation_space = gym.spaces.Dict(spaces_)
+
+    @classmethod
+    def transform(cls, state: np.ndarray, proprio: np.ndarray) -> np.ndarray:
+        """Rows ``(..., 7 n)`` of poses and ``(..., >= 10)`` of raw proprio -> the policy's rows."""
+        state = np.asarray(state, np.float32)
+        poses = state.reshape(*state.shape[:-1], -1, 7).copy()
+        rel = poses[..., :3] - np.asarray(proprio, np.float32)[..., None, 7:10]
+        poses[..., :3] = (poses[..., :3] - cls.ORIGIN) * cls.SCALE
+        flat = poses.reshape(*state.shape[:-1], -1)
+        rel = (rel * cls.SCALE).reshape(*state.shape[:-1], -1)
+        return np.concatenate([flat, rel], axis=-1).astype(np.float32)
+
+    def observation(self, observation: dict) -> dict:
+        out = dict(observation)
+        out["state"] = self.transform(observation["state"], observation["proprio"])
+        return out
+
+
 def make_policy_env(
     task: str,
     image_size: int,
@@ -78,6 +120,8 @@ def make_policy_env(
         cap = {} if max_episode_steps is None else {"max_episode_steps": int(max_episode_steps)}
         mode = "state" if privileged else "pixels"
         env = make_env(task, obs_mode=mode, image_size=image_size, **cap)
+        if privileged:
+            env = RelativePoses(env)
     return NormalizeAction(NormalizeProprio(env, stats=stats), stats=stats)
 
 
