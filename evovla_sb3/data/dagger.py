@@ -87,7 +87,8 @@ class ExpertLabeller:
                 f"envs {sorted(set(missing))} have no scripted expert (expert_plan): DAgger "
                 "labels with a Discoverse-L task's expert"
             )
-        self.experts = [ScriptedExpert(env) for env in self.envs]
+        # no MIN_STATE_STEPS floor: the label is the action for the state the physics shows
+        self.experts = [ScriptedExpert(env, floor=False) for env in self.envs]
 
     def reset(self, i: int) -> None:
         """Start env ``i``'s expert over (call right after that env reset)."""

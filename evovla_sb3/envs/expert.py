@@ -182,6 +182,9 @@ class ScriptedExpert:
         recover: go back when the physics undid a state's precondition or a finished move
             (default True); scripted perturbations (near misses) that deviate on purpose turn
             it off.
+        floor: keep each state at least ``MIN_STATE_STEPS`` steps (default True: the
+            demonstrations' QC rule); a labeller of another policy's states turns it off, so
+            its label is the action for the state the physics shows, not a wait.
     """
 
     def __init__(
@@ -190,12 +193,13 @@ class ScriptedExpert:
         pacing: Pacing | None = None,
         rng: np.random.Generator | None = None,
         recover: bool = True,
+        floor: bool = True,
     ):
         if pacing is not None and rng is None:
             raise ValueError("ScriptedExpert(pacing=...) needs a seeded rng=np.random.Generator")
         self.env = env.unwrapped
         self.pacing, self.rng = pacing, rng
-        self.recover = recover
+        self.recover, self.floor = recover, floor
         self.plan: list[ExpertState] = []
         self.reset()
 
@@ -244,7 +248,7 @@ class ScriptedExpert:
         if state.skip is not None and state.skip(phys, self.memory):
             return True
         met = self._goal_met(state, phys, pos, yaw)
-        if self.steps < MIN_STATE_STEPS:
+        if self.floor and self.steps < MIN_STATE_STEPS:
             self.floor_waits += int(met)
             return False
         if self.steps >= state.max_steps:

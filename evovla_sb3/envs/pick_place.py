@@ -233,25 +233,29 @@ class PickPlace:
 
             return enter
 
-        def lift_enter(ph, mem):
-            mem[key + "lift"] = ph.tcp + (0.0, 0.0, self.lift_height)
+        # targets are functions of what is observable now (the object's and its place's poses,
+        # the TCP), not of where the hand was when the state began: the expert labels a state a
+        # learner reached as it would its own
+        def lift_z(ph) -> float:
+            return ph.initial_pos[self.obj][2] + self.grasp_offset[2] + self.lift_height
 
-        def carry_enter(ph, mem):
-            mem[key + "in_hand"] = ph.tcp - ph.pos(self.obj)
+        def lift_target(ph, mem):
+            return np.array([ph.tcp[0], ph.tcp[1], lift_z(ph)]), gy
 
         def placed_tcp(ph, mem):
-            return self.place(ph) + mem[key + "in_hand"]
+            return self.place(ph) + (ph.tcp - ph.pos(self.obj))  # the current in-hand offset
 
         def carry_target(ph, mem):
             target = placed_tcp(ph, mem)
-            target[2] = max(mem[key + "lift"][2], target[2] + self.carry_clearance)
+            target[2] = max(lift_z(ph), target[2] + self.carry_clearance)
             return target, py
 
         def lower_target(ph, mem):
             return placed_tcp(ph, mem) + (0.0, 0.0, 0.002), py
 
-        def rise_enter(ph, mem):
-            mem[key + "rise"] = ph.tcp + (0.0, 0.0, self.rise_height)
+        def rise_target(ph, mem):
+            z = self.place(ph)[2] + self.grasp_offset[2] + self.rise_height
+            return np.array([ph.tcp[0], ph.tcp[1], z]), py
 
         def in_corridor(ph, mem):
             """TCP over the grasp point, between it and the pre-grasp height, fingers open."""
@@ -304,16 +308,15 @@ class PickPlace:
             ),
             ExpertState(
                 f"{p}/close",
-                hold,
+                grasp_target,
                 grip_toward(w - 0.002),
                 done_when="hold",
                 extra_done=grip_reached(w - 0.002),
-                on_enter=remember_hold(gy),
                 valid=at_object,
             ),
             ExpertState(
                 f"{p}/secure",
-                hold,
+                grasp_target,
                 grip_toward(squeeze, rate=secure_rate),
                 done_when="hold",
                 extra_done=secured,
@@ -321,10 +324,9 @@ class PickPlace:
             ),
             ExpertState(
                 f"{p}/lift",
-                lambda ph, mem: (mem[key + "lift"], gy),
+                lift_target,
                 fixed(CLOSED),
                 tol=0.006,
-                on_enter=lift_enter,
                 valid=in_hand,
             ),
             ExpertState(
@@ -332,7 +334,6 @@ class PickPlace:
                 carry_target,
                 fixed(CLOSED),
                 tol=0.004,
-                on_enter=carry_enter,
                 max_steps=80,
                 valid=in_hand,
             ),
@@ -351,12 +352,11 @@ class PickPlace:
             ),
             ExpertState(
                 f"{p}/rise",
-                lambda ph, mem: (mem[key + "rise"], py),
+                rise_target,
                 # keep the fingers where they are (the measured target): spreading them would
                 # reach the clearance too soon
                 lambda ph, steps: opening_command(measured_grip_target(ph)),
                 tol=0.006,
-                on_enter=rise_enter,
                 speed=self.rise_speed,
                 valid=lambda ph, mem: self.achieved(ph),
             ),

@@ -70,27 +70,18 @@ COLOURS = {"jujube": "0.55 0.12 0.08 1", "cup": "0.92 0.92 0.88 1", "plate": "0.
 
 class _HandlePick(PickPlace):
     """PickPlace for an object held off-centre: the grasp offset turns with the object (the handle
-    yaws with the cup), and carry and lower follow the object's current in-hand offset, since
-    the pinch lets it tilt a few degrees while it hangs from its handle."""
+    yaws with the cup), and lift, carry and lower go at ``CUP_SPEED`` (the pinch lets it tilt a
+    few degrees while it hangs from its handle; PickPlace servos the object through its current
+    in-hand offset)."""
 
     def grasp_point(self, phys: Physics) -> np.ndarray:
         return phys.pos(self.obj) + phys.mat(self.obj) @ np.asarray(self.grasp_offset)
 
     def expert_states(self, prefix: str | None = None) -> list[ExpertState]:
+        # carry and lower already servo the object through its current in-hand offset
         states = super().expert_states(prefix)
-        key = f"{prefix or self.obj}/in_hand"  # the offset PickPlace records on entering carry
-
-        def tracking(target):
-            def follow(ph, mem):
-                pos, yaw = target(ph, mem)
-                return pos + (ph.tcp - ph.pos(self.obj)) - mem[key], yaw
-
-            return follow
-
         for state in states[4:7]:  # lift, carry, lower: gently
             state.speed = CUP_SPEED
-        for state in states[5:7]:  # carry, lower: servo the object, not the hand
-            state.target = tracking(state.target)
         return states
 
 
