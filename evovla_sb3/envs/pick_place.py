@@ -223,6 +223,10 @@ class PickPlace:
         def grasp_target(ph, mem):
             return self.grasp_point(ph), gy
 
+        def centre_target(ph, mem):
+            """Over the grasp point at the hand's height: centre, do not push down."""
+            return np.array([*self.grasp_point(ph)[:2], ph.tcp[2]]), gy
+
         def hold(ph, mem):
             return mem[key + "hold"], mem.get(key + "hold_yaw", gy)
 
@@ -308,7 +312,7 @@ class PickPlace:
             ),
             ExpertState(
                 f"{p}/close",
-                grasp_target,
+                centre_target,
                 grip_toward(w - 0.002),
                 done_when="hold",
                 extra_done=grip_reached(w - 0.002),
@@ -316,7 +320,7 @@ class PickPlace:
             ),
             ExpertState(
                 f"{p}/secure",
-                grasp_target,
+                centre_target,
                 grip_toward(squeeze, rate=secure_rate),
                 done_when="hold",
                 extra_done=secured,
