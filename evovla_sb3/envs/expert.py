@@ -43,11 +43,13 @@ MIN_STATE_STEPS = 7
 #: fraction of the remaining distance covered per step: a 4 cm move to a 3 mm tolerance takes
 #: 7 steps, so short moves meet MIN_STATE_STEPS by the profile, not by waiting at the target
 GAIN = 0.3
-MIN_STEP = 0.0015  # m, smallest translation per step (the tail of a move does not crawl)
+MIN_STEP = 0.0025  # m, smallest translation per step: the tail of a move does not crawl, and stays
+#: above the 1.5 mm/step at which stage discovery (stages/events.py) sees the TCP at rest
 #: m per control step that gripper states move the finger target (pad-to-pad): a 32 mm close
 #: takes 8 steps
 GRIP_RATE = 0.004
 GRIP_DONE = 0.0005  # m, a gripper state's target counts as reached within this
+GRIP_REST = 0.005  # m/s of opening speed below which the fingers are at rest (0.25 mm/step)
 CORRIDOR_XY = 0.004  # m, xy radius of the descent corridor that ends an approach early
 OPEN, CLOSED = 1.0, -1.0
 
@@ -96,10 +98,12 @@ def grip_toward(goal: float, rate: float = GRIP_RATE) -> Callable[[Physics, int]
 
 
 def grip_reached(goal: float) -> Callable[[Physics, dict], bool]:
-    """Done condition of a gripper state: the measured finger target is at ``goal`` (m)."""
+    """Done condition of a gripper state: the measured finger target is at ``goal`` (m) and the
+    fingers are at rest (a visible stop, which is what ends a grip stage for discovery too)."""
 
     def done(phys: Physics, memory: dict) -> bool:
-        return abs(measured_grip_target(phys) - goal) < GRIP_DONE
+        at_rest = abs(phys.opening_velocity) < GRIP_REST
+        return abs(measured_grip_target(phys) - goal) < GRIP_DONE and at_rest
 
     return done
 
@@ -235,9 +239,11 @@ class ScriptedExpert:
 
     def _goal_met(self, state: ExpertState, phys: Physics, pos, yaw) -> bool:
         if state.done_when == "reached":
+            # within tolerance and within one short last step of the target: every move ends
+            # at rest (a visible stop, the event that ends a move's stage for discovery)
             err = np.linalg.norm(pos - phys.tcp)
             rot = np.linalg.norm(rotation_error(yaw_down(yaw), phys.arm.tcp_mat))
-            done = err < state.tol and rot < 0.05
+            done = err < min(state.tol, MIN_STEP) and rot < 0.05
         else:
             done = True
         if done and state.extra_done is not None:

@@ -8,16 +8,23 @@ them:
 ====  =========  =================================================  ==============================
 k     state      expert does                                        stage completes when
 ====  =========  =================================================  ==============================
-0     approach   TCP to ``approach_height`` above the grasp point    TCP within 12 mm of that point
+0     approach   TCP to ``approach_height`` above the grasp point    TCP within 6 mm of that point
 1     descend    TCP down to the grasp point                         TCP within 8 mm of it
-2     close      fingers ramp closed onto the object's width        pads within 4 mm of the width
-3     secure     fingers squeeze, ramping the grip force up          both pads touch, force high
-4     lift       TCP up by ``lift_height``                           object 1 cm short of that
+2     close      finger target closes 4 mm/step onto the width       pads within 4 mm of the width
+3     secure     finger target squeezes until the force is high      both pads touch, force high
+4     lift       TCP up to ``lift_height`` above the grasp point     object 1 cm short of that
 5     carry      object above its place position                     object within 12 mm in xy
 6     lower      object down onto its place                          object within 6 mm of place
-7     release    fingers ramp open                                  no pad contact, open 2.5 cm
-8     rise       TCP up by ``rise_height``, slowly                   80% risen, 3 cm clear of it
+7     release    finger target opens until the pads are apart        no pad contact, open 2.5 cm
+8     rise       TCP up by ``rise_height``, slowly                   80% risen (or 5 cm clear)
+                                                                     and 3 cm clear of it
 ====  =========  =================================================  ==============================
+
+Every state ends on measured quantities (the TCP at rest within tolerance, the finger target
+reached with the fingers at rest, the grip force), and its target is a function of the current
+poses; a failed precondition sends the expert back to the move's approach
+(:class:`~evovla_sb3.envs.expert.ScriptedExpert`). Ground truth closes over a primitive: a later
+stage implies the earlier ones (:mod:`~evovla_sb3.envs.ground_truth`).
 
 Positions are world-frame metres; yaws are radians about world z.
 """
@@ -62,6 +69,10 @@ GRIP_FORCE_FRACTION = 0.85
 #: m above the grasp point below which an approach climbs back up rather than moving sideways:
 #: the pads end 1 cm below the TCP, so they stay ~2 cm above a 3 cm object's top
 APPROACH_FLOOR = 0.045
+#: m, the approach stage completes within this of the pre-grasp point: close to where the
+#: expert's move comes to rest, so the stage ends with the physical stop discovery sees
+APPROACH_GT_TOL = 0.006
+APPROACH_NEAR_XY = 0.02  # m: within this of the pre-grasp point in xy, the hand is "over" it
 #: control steps the squeeze takes to reach the secure force (its rate follows from the depth
 #: needed, so thin handles and cubes alike take this long)
 SECURE_STEPS = 7
@@ -162,7 +173,7 @@ class PickPlace:
 
         def approach(ph: Physics) -> bool:
             above = self.grasp_point(ph) + (0.0, 0.0, self.approach_height)
-            near = np.linalg.norm(ph.tcp - above) < 0.012 and ph.opening > w + 0.015
+            near = np.linalg.norm(ph.tcp - above) < APPROACH_GT_TOL and ph.opening > w + 0.015
             return bool(near) and self._aligned(ph, self.grasp_yaw)
 
         def descend(ph: Physics) -> bool:
@@ -286,11 +297,13 @@ class PickPlace:
         released = grip_reached(pre_open)
 
         def approach_target(ph, mem):
-            # above the grasp point; a hand already lower (a learner's, or after a drop) that is
-            # clear of the object's top corrects xy at its own height instead of climbing back
+            # above the grasp point; a hand already lower and nearly over the object (a
+            # learner's, or after a drop), clear of the object's top, corrects xy at its own
+            # height instead of climbing back
             target = self.grasp_point(ph) + (0.0, 0.0, self.approach_height)
             floor = self.grasp_point(ph)[2] + APPROACH_FLOOR
-            if floor < ph.tcp[2] < target[2]:
+            near = np.hypot(*(ph.tcp - target)[:2]) < APPROACH_NEAR_XY
+            if near and floor < ph.tcp[2] < target[2]:
                 target[2] = ph.tcp[2]
             return target, gy
 
