@@ -319,7 +319,7 @@ class ScriptedExpert:
         # the profile is keyed to the remaining error (observable), not to the time in the
         # state: translation and rotation, each in units of its per-step limit, move along one
         # straight line in that 6-D space (so they end together), GAIN of the remaining error
-        # per step, at least MIN_STEP, capped at the state's speed
+        # per step, at least MIN_STEP until the last 2 MIN_STEP, capped at the state's speed
         error = np.concatenate(
             [
                 (pos - phys.tcp) / MAX_TRANSLATION,
@@ -329,7 +329,11 @@ class ScriptedExpert:
         remaining = max(float(np.linalg.norm(error[:3])), float(np.linalg.norm(error[3:])))
         if remaining > 1e-9:
             cap = state.speed * self._speed
-            step = min(cap, max(GAIN * remaining, min(MIN_STEP / MAX_TRANSLATION, remaining)))
+            floor = MIN_STEP / MAX_TRANSLATION
+            if remaining > 2 * floor:
+                step = min(cap, max(GAIN * remaining, floor))
+            else:  # the last few mm at GAIN alone: the move visibly comes to rest
+                step = min(cap, GAIN * remaining)
             action[:6] = error * (step / remaining)
         else:
             action[:6] = 0.0
