@@ -117,6 +117,27 @@ def table(task: str, results: Path) -> Table:
     return out
 
 
+def markdown(results: Path) -> str:
+    """Every finished trial of every task as a Markdown table (for docs/training.md)."""
+    lines = [
+        "| task | trial | what | SR first action [95%] | SR temporal ensemble [95%] "
+        "| first stage < 0.5 (first / ensemble) | BC s |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for path in sorted(results.glob("*/*.json")):
+        r = json.loads(path.read_text())
+        lo, hi = r["success_rate_ci95"]
+        elo, ehi = r["ensemble_success_rate_ci95"]
+        lines.append(
+            f"| {r['task']} | `{r['trial']}` | {r['what']} "
+            f"| {r['success_rate']:.0%} [{lo:.0%}, {hi:.0%}] "
+            f"| {r['ensemble_success_rate']:.0%} [{elo:.0%}, {ehi:.0%}] "
+            f"| {_first_failure(r['stage_progress'])} / "
+            f"{_first_failure(r['ensemble_stage_progress'])} | {r['wall_time_s']['bc']:.0f} |"
+        )
+    return "\n".join(lines)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--task", default="stack")
@@ -125,8 +146,12 @@ def main() -> None:
     parser.add_argument("--runs", type=Path, default=Path("runs/bc_levers"))
     parser.add_argument("--cache", type=Path, default=None)
     parser.add_argument("--list", action="store_true", help="print the trials and exit")
+    parser.add_argument("--markdown", action="store_true", help="print the results as Markdown")
     args = parser.parse_args()
     console = Console(stderr=True)
+    if args.markdown:
+        print(markdown(args.results))
+        return
     if args.list:
         for name, (what, overrides) in TRIALS.items():
             console.print(f"{name}: {what} {overrides}")

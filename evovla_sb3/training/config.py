@@ -151,7 +151,7 @@ class TrainConfig:
     seed: int = 0
     n_envs: int = 4
     image_size: int = 64
-    demos: int = 20
+    demos: int = 50
     calibrate_epochs: int = 6
     bc_epochs: int = 20
     bc_shift: int = 0
