@@ -7,7 +7,7 @@ held a state whose goal was already met (``floor_waits``: a hidden timer the pol
 0 is the aim), and recoveries. ``--replay`` seeds are replayed from their actions and compared
 observation by observation (bit-identical or not).
 
-    python bench/expert_figures.py --seeds 50 [--tasks stack jujube_cup] [--json out.json]
+    python bench/expert_figures.py --seeds 50 [--pacing random] [--tasks stack] [--json out.json]
 """
 
 from __future__ import annotations
@@ -21,13 +21,18 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
+from evovla_sb3.data.collect import PACING_STREAM
 from evovla_sb3.envs import DISCOVERSE_L, make_env
-from evovla_sb3.envs.expert import MIN_STATE_STEPS, ScriptedExpert
+from evovla_sb3.envs.expert import MIN_STATE_STEPS, Pacing, ScriptedExpert
 
 
-def episode(env, seed: int):
+def episode(env, seed: int, pacing: str = "fixed"):
     obs, _ = env.reset(seed=seed)
-    expert = ScriptedExpert(env)
+    if pacing == "random":  # the demos' random pacing: the same generator collection uses
+        rng = np.random.default_rng([seed, PACING_STREAM])
+        expert = ScriptedExpert(env, pacing=Pacing(), rng=rng)
+    else:
+        expert = ScriptedExpert(env)
     names, actions, observations, completions = [], [], [obs], []
     while True:
         action = expert.act()
@@ -58,11 +63,11 @@ def stage_segments(completions: list[int]) -> list[int]:
     return [b - a for a, b in zip(starts, steps, strict=True)]
 
 
-def measure(task: str, seeds: int, replays: int) -> dict:
+def measure(task: str, seeds: int, replays: int, pacing: str = "fixed") -> dict:
     env = make_env(task, obs_mode="state")
     rows = []
     for seed in range(seeds):
-        expert, names, actions, observations, completions, success = episode(env, seed)
+        expert, names, actions, observations, completions, success = episode(env, seed, pacing)
         runs = [len(list(group)) for _, group in itertools.groupby(names)]
         identical = replay_identical(env, seed, actions, observations) if seed < replays else None
         rows.append(
@@ -80,6 +85,7 @@ def measure(task: str, seeds: int, replays: int) -> dict:
     lengths = [r["length"] for r in rows]
     return {
         "task": task,
+        "pacing": pacing,
         "seeds": seeds,
         "success_rate": float(np.mean([r["success"] for r in rows])),
         "length_median": float(np.median(lengths)),
@@ -97,10 +103,12 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=50)
     parser.add_argument("--replay", type=int, default=5, help="seeds replayed bit for bit")
     parser.add_argument("--tasks", nargs="+", default=list(DISCOVERSE_L))
+    parser.add_argument("--pacing", choices=("fixed", "random"), default="fixed")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
-    results = [measure(t, args.seeds, args.replay) for t in args.tasks]
-    table = Table(title=f"Scripted experts, {args.seeds} seeds (floor {MIN_STATE_STEPS} steps)")
+    results = [measure(t, args.seeds, args.replay, args.pacing) for t in args.tasks]
+    title = f"Scripted experts, {args.pacing} pacing, {args.seeds} seeds"
+    table = Table(title=f"{title} (floor {MIN_STATE_STEPS} steps)")
     for col in ("task", "SR", "length", "min state", "min stage", "floor waits", "replay"):
         table.add_column(col, justify="right")
     for r in results:
