@@ -209,9 +209,9 @@ def test_normalize_proprio_explicit_stats_and_clip(make):
     env = NormalizeProprio(make("jujube_cup", obs_mode="state"), stats=stats, clip=True)
     obs, _ = env.reset(seed=0)
     assert np.all(np.abs(obs["proprio"]) <= 1.0) and env.observation_space.contains(obs)
-    with pytest.raises(StatsError, match="14"):
+    with pytest.raises(StatsError, match=f"proprio has shape \\({PROPRIO_DIM},\\)"):
         bad = json.loads(json.dumps(stats))
-        for field in ("q01", "q99", "mean", "std"):
+        for field in ("q01", "q99", "mean", "std", "min_span"):
             bad["proprio"][field] = bad["proprio"][field][:5]
         NormalizeProprio(make("stack", obs_mode="state"), stats=bad)
 
@@ -277,3 +277,34 @@ def test_cli_stats_bad_folders_exit_2(tmp_path):
     assert result.exit_code == 2 and "unfinished collection" in result.stderr
     with pytest.raises(DemosError):
         compute_folder_stats(unfinished)
+
+
+def test_min_span_keeps_a_quantity_the_demos_hold_still_from_blowing_up():
+    stats = {
+        "task": "t",
+        "count": 1,
+        "actions": {"q01": [0.0], "q99": [1.0], "mean": [0.5], "std": [0.1]},
+        "proprio": {
+            "q01": [-0.001, 0.0],
+            "q99": [0.001, 2.0],
+            "mean": [0.0, 1.0],
+            "std": [0.001, 0.5],
+            "min_span": [0.2, 0.2],
+        },
+    }
+    norm = Normalizer(stats)
+    # 0.01 off a 2 mm demo range: 0.1 with the 0.2 floor, not 10 (the raw q01..q99 map)
+    np.testing.assert_allclose(norm.normalize_proprio([0.01, 1.0]), [0.1, 0.0], atol=1e-12)
+    np.testing.assert_allclose(norm.unnormalize_proprio([0.1, 0.0]), [0.01, 1.0], atol=1e-12)
+    bad = json.loads(json.dumps(stats))
+    bad["proprio"]["min_span"] = [0.2]
+    with pytest.raises(StatsError, match="min_span must hold 2"):
+        Normalizer(bad)
+
+
+def test_shipped_stats_carry_the_physical_span_floors():
+    from evovla_sb3.envs.base import PROPRIO_MIN_SPAN
+
+    for task in ALL_TASKS:
+        span = load_task_stats(task)["proprio"]["min_span"]
+        np.testing.assert_allclose(span, PROPRIO_MIN_SPAN)
