@@ -1,11 +1,12 @@
 """BC levers, one by one: success rate of the cloned policy per configuration (no PPO).
 
 Each trial is an ordinary ``evovla train`` run with ``total_steps = 0`` (BC, then the final
-evaluation on the 50 held-out seeds) of the ``bc_ppo`` baseline, plus the overrides that name
-the lever; the bundle is then also evaluated with the temporal-ensemble executor. A trial's
-result (SR with its 95% interval for both executors, per-stage pass rates, wall time per
-phase, DAgger rounds) is written to ``<results>/<task>/<trial>.json`` as soon as it finishes;
-a rerun skips finished trials, so the study resumes where it stopped. The table at the end
+evaluation on the 50 held-out seeds) of the ``bc_ppo`` baseline (``evovla_obs``: the ``evovla``
+one, whose policy also sees the SAR tracker's stage and the LHM memory), plus the overrides
+that name the lever; the bundle is then also evaluated with the temporal-ensemble executor. A
+trial's result (SR with its 95% interval for both executors, per-stage pass rates, wall time
+per phase, DAgger rounds) is written to ``<results>/<task>/<trial>.json`` as soon as it
+finishes; a rerun skips finished trials, so the study resumes where it stopped. The table at the end
 reads every finished trial of the task.
 
     python bench/bc_levers.py --task stack --trials bc demos50 dagger --results results/bc_levers
@@ -27,6 +28,7 @@ from evovla_sb3.training.config import config_from_dict
 from evovla_sb3.training.pipeline import run_training
 
 BASE = {"baseline": "bc_ppo", "total_steps": 0, "eval_episodes": 50, "bc_eval_episodes": 50}
+# (a trial may override the baseline: evovla_obs clones onto the evovla policy's observation)
 DAGGER = {"dagger_rounds": 3, "dagger_episodes": 12, "dagger_epochs": 8}
 #: name -> (what it tests, overrides on BASE)
 TRIALS: dict[str, tuple[str, dict]] = {
@@ -37,6 +39,10 @@ TRIALS: dict[str, tuple[str, dict]] = {
     "dagger": ("50 demos + DAgger 3 x 12 episodes", {"demos": 50, **DAGGER}),
     "dagger_shift4": ("DAgger + random shift 4 px", {"demos": 50, "bc_shift": 4, **DAGGER}),
     "dagger_px96": ("DAgger at 96 px", {"demos": 50, "image_size": 96, **DAGGER}),
+    "evovla_obs": (
+        "50 demos, the evovla baseline's observation (+ SAR stage, LHM memory, instruction)",
+        {"baseline": "evovla", "demos": 50},
+    ),
     "privileged": (
         "privileged state (proprio + object poses), MLP",
         {"demos": 50, "privileged": True, "bc_epochs": 60},

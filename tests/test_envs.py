@@ -23,7 +23,7 @@ from evovla_sb3.errors import (
 )
 
 EXPECTED_STAGES = {"stack": 18, "jujube_cup": 19, "block_bridge": 79, "stack_reversed": 18}
-EXPECTED_CAPS = {"stack": 400, "jujube_cup": 400, "block_bridge": 800, "stack_reversed": 400}
+EXPECTED_CAPS = {"stack": 400, "jujube_cup": 400, "block_bridge": 1000, "stack_reversed": 400}
 
 
 def test_stack_reversed_builds_the_tower_the_other_way():

@@ -24,7 +24,7 @@ TASKS: dict[str, tuple[str, str, int]] = {
     "block_bridge": (
         "EvoVLA/BlockBridge-v0",
         "evovla_sb3.envs.tasks.block_bridge:BlockBridgeEnv",
-        800,
+        1000,
     ),
     "stack_reversed": (
         "EvoVLA/StackReversed-v0",

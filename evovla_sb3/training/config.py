@@ -131,7 +131,7 @@ class TrainConfig:
         periodic_eval_episodes: episodes per periodic evaluation, int >= 1.
         checkpoint_every: PPO steps between checkpoint bundles, int >= 0 (0: only at the end).
         max_episode_steps: episode cap override for training and evaluation envs, int >= 8, or
-            None for the task's cap (400; 800 for block_bridge). For smoke tests; the paper's
+            None for the task's cap (400; 1000 for block_bridge). For smoke tests; the paper's
             numbers use the task caps.
         near_miss_episodes: near-miss episodes per perturbation kind for calibration, int >= 0.
         demos_dir: an existing demonstration folder of the task to use instead of collecting

@@ -1,4 +1,4 @@
-"""Block Bridge: set two bars beside the arch, then stack three cubes on each (79 stages, cap 800).
+"""Block Bridge: set two bars beside the arch, then stack three cubes on each (79 stages, cap 1000).
 
 A static arch (two pillars and a lintel, 42 mm tall) stands at ``ARCH_XY``. Two bars
 (30 x 60 x 30 mm) start lying with their long axis along x in the far row; each is grasped across
@@ -85,7 +85,8 @@ class BlockBridgeEnv(DiscoverseEnv):
         "Build the block bridge: place the two bars beside the arch, then stack three cubes on "
         "each bar."
     )
-    max_episode_steps = 800
+    #: the expert takes ~760 steps (its moves end at rest), ~880 with random pacing
+    max_episode_steps = 1000
     object_names = ("bar_a", "bar_b", *STACKS["bar_a"], *STACKS["bar_b"])
 
     def scene(self) -> SceneSpec:
