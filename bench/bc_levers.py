@@ -43,6 +43,10 @@ TRIALS: dict[str, tuple[str, dict]] = {
         "50 demos, the evovla baseline's observation (+ SAR stage, LHM memory, instruction)",
         {"baseline": "evovla", "demos": 50},
     ),
+    "evovla_obs_small": (
+        "evovla_obs with 20 demos and 20 evaluation episodes (Block Bridge within a session)",
+        {"baseline": "evovla", "demos": 20, "eval_episodes": 20, "bc_eval_episodes": 20},
+    ),
     "privileged": (
         "privileged state (proprio + object poses), MLP",
         {"demos": 50, "privileged": True, "bc_epochs": 60},
