@@ -43,6 +43,14 @@ TRIALS: dict[str, tuple[str, dict]] = {
         "50 demos, the evovla baseline's observation (+ SAR stage, LHM memory, instruction)",
         {"baseline": "evovla", "demos": 50},
     ),
+    "evovla_obs_pose": (
+        "evovla_obs, the policy reading proprio's pose only (no velocities)",
+        {"baseline": "evovla", "demos": 50, "policy_velocities": False},
+    ),
+    "evovla_obs_epochs60": (
+        "evovla_obs with 60 BC epochs",
+        {"baseline": "evovla", "demos": 50, "bc_epochs": 60},
+    ),
     "evovla_obs_small": (
         "evovla_obs with 20 demos and 20 evaluation episodes (Block Bridge within a session)",
         {"baseline": "evovla", "demos": 20, "eval_episodes": 20, "bc_eval_episodes": 20},
@@ -50,6 +58,18 @@ TRIALS: dict[str, tuple[str, dict]] = {
     "privileged": (
         "privileged state (proprio + object poses), MLP",
         {"demos": 50, "privileged": True, "bc_epochs": 60},
+    ),
+    "privileged_epochs150": (
+        "privileged with 150 BC epochs",
+        {"demos": 50, "privileged": True, "bc_epochs": 150},
+    ),
+    "privileged_demos100": (
+        "privileged with 100 demos",
+        {"demos": 100, "privileged": True, "bc_epochs": 60},
+    ),
+    "privileged_vel": (
+        "privileged, the policy reading proprio's velocities too",
+        {"demos": 50, "privileged": True, "bc_epochs": 60, "policy_velocities": True},
     ),
     "privileged_dagger": (
         "privileged state + DAgger 3 x 12",

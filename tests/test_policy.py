@@ -353,3 +353,33 @@ def test_save_load_round_trip(tmp_path):
                 strict=True,
             ):
                 assert th.equal(a, b)
+
+
+def test_proprio_indices_read_only_the_picked_entries():
+    policy, env = make_policy(
+        keys=("image", "proprio"),
+        features_extractor_kwargs=dict(view_dim=16, vector_dim=16, proprio_indices=(0, 1, 2)),
+    )
+    extractor = policy.features_extractor
+    assert extractor.vectors["proprio"][1].in_features == 3
+    obs = batch(env, n=4)
+    changed = {k: v.copy() for k, v in obs.items()}
+    changed["proprio"][:, 3:] += 0.5  # entries the policy does not read
+    with th.no_grad():
+        same = policy.predict_action_chunk(obs), policy.predict_action_chunk(changed)
+        changed["proprio"][:, 1] += 0.5  # one it reads
+        other = policy.predict_action_chunk(changed)
+    assert th.equal(*same)
+    assert not th.equal(same[0], other)
+
+
+@pytest.mark.parametrize(
+    ("indices", "match"), [((0, 14), r"\[0, 14\)"), ((1, 1), "repeated"), ((), "distinct")]
+)
+def test_bad_proprio_indices_are_typed_errors(indices, match):
+    env = FakeDictEnv(keys=("image", "proprio"))
+    with pytest.raises(InvalidConfigError, match=match):
+        EvoVLAExtractor(env.observation_space, proprio_indices=indices)
+    env = FakeDictEnv(keys=("image",))
+    with pytest.raises(InvalidConfigError, match="needs a 1-D 'proprio'"):
+        EvoVLAExtractor(env.observation_space, proprio_indices=(0,))

@@ -40,6 +40,7 @@ from evovla_sb3.training.report import new_history, sample_efficiency
         ({"baseline": "ppo", "ablations": ["no_memory"]}, "apply to baseline 'evovla' only"),
         ({"privileged": True}, "privileged = true needs baseline 'bc_ppo' or 'ppo'"),
         ({"privileged": 1}, "privileged = 1 must be true or false"),
+        ({"policy_velocities": "no"}, "policy_velocities = 'no' must be true or false"),
         ({"executor": "mean"}, "executor = 'mean'; choose one of first, ensemble"),
         ({"dagger_beta": 1.5}, r"dagger_beta = 1.5 is out of range: must be in \[0, 1\]"),
         ({"dagger_episodes": 0}, r"dagger_episodes = 0 is out of range: must be >= 1"),
@@ -253,3 +254,33 @@ def test_privileged_dagger_run_end_to_end(tmp_path):
     for executor in ("first", "ensemble"):
         out, _ = evaluate_bundle(tmp_path / "run" / "final", "stack", 2, seed, executor=executor)
         assert out["executor"] == executor and out["episodes"] == 2
+
+
+def test_relative_poses_give_offsets_and_their_millimetre_fovea():
+    from evovla_sb3.training.envs import RelativePoses
+
+    state = np.array([[0.33, 0.0, 0.02, 1, 0, 0, 0, 0.40, 0.1, 0.02, 1, 0, 0, 0]], np.float32)
+    proprio = np.zeros((1, 28), np.float32)
+    proprio[0, 7:10] = (0.332, 0.0, 0.05)  # TCP 2 mm beside and 3 cm above the first object
+    out = RelativePoses.transform(state, proprio)
+    assert out.shape == (1, 2 * 13)
+    rel, fovea = out[0, 14:20], out[0, 20:26]
+    np.testing.assert_allclose(rel[:3], [-0.02, 0.0, -0.3], atol=1e-6)  # decimetres
+    np.testing.assert_allclose(fovea[:3], np.tanh([-0.2, 0.0, -3.0]), atol=1e-5)
+    np.testing.assert_allclose(fovea[3:], [1, 1, -1], atol=0.01)  # 7 cm away: saturated
+
+
+def test_policies_read_the_velocities_with_cameras_only_by_default():
+    from evovla_sb3.policies.extractor import PROPRIO_POLICY_INDICES
+    from evovla_sb3.training.pipeline import policy_kwargs_for
+
+    assert PROPRIO_POLICY_INDICES == tuple(range(14))
+    privileged = {"baseline": "bc_ppo", "privileged": True}
+    for data, pose_only in [
+        ({}, False),  # with cameras the velocities help (docs/training.md)
+        (privileged, True),
+        ({"policy_velocities": False}, True),
+        ({**privileged, "policy_velocities": True}, False),
+    ]:
+        extractor = policy_kwargs_for(config_from_dict(data)).get("features_extractor_kwargs", {})
+        assert (extractor.get("proprio_indices") == PROPRIO_POLICY_INDICES) is pose_only, data

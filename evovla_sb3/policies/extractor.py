@@ -22,7 +22,7 @@ one-hot, ``MultiBinary`` float. SB3 transposes channel-last image spaces with
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import torch as th
 from gymnasium import spaces
@@ -34,6 +34,7 @@ from stable_baselines3.common.preprocessing import (
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 
+from evovla_sb3.envs.base import PROPRIO_LAYOUT
 from evovla_sb3.errors import EvoVLAError, InvalidConfigError
 
 __all__ = [
@@ -165,6 +166,38 @@ class MemoryPool(nn.Module):
         return self.out(th.cat([pooled, count / memory.shape[1]], dim=1))
 
 
+#: the ``proprio`` entries the training pipeline's policies read by default: joints, opening
+#: and TCP pose (the first 14), not the velocities or the force. A clone that sees the
+#: velocities copies them (the expert's next action is close to its last one, which the velocity
+#: shows) and stalls once its own actions slow it down: a privileged-state clone on Stack went
+#: from 20/20 to 0/20 with the velocities, 16/20 with the force (docs/training.md, "What the
+#: policy reads")
+PROPRIO_POLICY_INDICES = tuple(range(PROPRIO_LAYOUT["tcp_quat"].stop))
+
+
+def _proprio_indices(
+    observation_space: spaces.Dict, indices: Sequence[int] | None
+) -> list[int] | None:
+    """``indices`` checked against the ``proprio`` key's length (``None``: read it all)."""
+    if indices is None:
+        return None
+    space = observation_space.spaces.get("proprio")
+    if space is None or len(space.shape) != 1:
+        raise InvalidConfigError(
+            f"proprio_indices={list(indices)} needs a 1-D 'proprio' observation key; the "
+            f"observation has {sorted(observation_space.spaces)}: pass proprio_indices=None"
+        )
+    picked = [int(i) for i in indices]
+    n = int(space.shape[0])
+    bad = [i for i in picked if not 0 <= i < n]
+    if not picked or bad or len(set(picked)) != len(picked):
+        raise InvalidConfigError(
+            f"proprio_indices={picked}: must be distinct indices in [0, {n}) of the {n}-D "
+            f"'proprio' key (out of range or repeated: {bad or 'repeated'})"
+        )
+    return picked
+
+
 class EvoVLAExtractor(BaseFeaturesExtractor):
     """Features of a Dict observation for :class:`~evovla_sb3.policies.EvoVLAPolicy`.
 
@@ -179,6 +212,9 @@ class EvoVLAExtractor(BaseFeaturesExtractor):
         film: FiLM-condition the image features on ``instruction`` when both are present.
         memory_pooling: ``"attention"`` (default) or ``"mean"`` over the valid memory tokens.
         allow_privileged: accept the privileged ``state`` key (state-based baselines only).
+        proprio_indices: which entries of ``proprio`` the policy reads (default ``None``: all);
+            :data:`PROPRIO_POLICY_INDICES` reads the pose and leaves the
+            velocities out, which behaviour cloning otherwise copies (docs/training.md).
     """
 
     def __init__(
@@ -191,6 +227,7 @@ class EvoVLAExtractor(BaseFeaturesExtractor):
         film: bool = True,
         memory_pooling: str = "attention",
         allow_privileged: bool = False,
+        proprio_indices: Sequence[int] | None = None,
     ) -> None:
         if not isinstance(observation_space, spaces.Dict):
             raise InvalidConfigError(
@@ -213,7 +250,10 @@ class EvoVLAExtractor(BaseFeaturesExtractor):
             )
         keys = set(observation_space.spaces)
         check_privileged(observation_space, allow_privileged)
+        picked = _proprio_indices(observation_space, proprio_indices)
         super().__init__(observation_space, features_dim)
+        index = None if picked is None else th.as_tensor(picked, dtype=th.long)
+        self.register_buffer("proprio_index", index)
         self.image_keys: list[str] = []
         self.channels_last: dict[str, bool] = {}
         encoders, vectors = {}, {}
@@ -233,6 +273,8 @@ class EvoVLAExtractor(BaseFeaturesExtractor):
             ):
                 # stage (one-hot -> an embedding), proprio, state, or an env's own vector key
                 in_dim = get_flattened_obs_dim(space)
+                if key == "proprio" and picked is not None:
+                    in_dim = len(picked)
                 vectors[key] = nn.Sequential(nn.Flatten(), nn.Linear(in_dim, vector_dim), nn.ReLU())
                 total += vector_dim
             else:
@@ -286,7 +328,10 @@ class EvoVLAExtractor(BaseFeaturesExtractor):
                 feat = feat * (1.0 + gamma) + beta
             parts.append(feat)
         for key, layer in self.vectors.items():
-            parts.append(layer(observations[key].float()))
+            value = observations[key].float()
+            if key == "proprio" and self.proprio_index is not None:
+                value = value.index_select(-1, self.proprio_index)
+            parts.append(layer(value))
         if self.instruction is not None:
             parts.append(self.instruction(instruction))
         if self.memory is not None:

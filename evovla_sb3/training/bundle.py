@@ -333,6 +333,7 @@ SHAPE_FIELDS = (
     "features_dim",
     "ablations",
     "privileged",
+    "policy_velocities",
 )
 
 

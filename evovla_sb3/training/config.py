@@ -119,6 +119,11 @@ class TrainConfig:
             ``proprio`` + the object poses ``state`` through MLPs, no cameras
             (``allow_privileged=True``); baselines ``bc_ppo`` and ``ppo`` only (the shaping's
             scorer needs pixels).
+        policy_velocities: whether the policy reads all 28 ``proprio`` entries (True) or only the
+            14 pose entries (False; :data:`~evovla_sb3.policies.extractor.PROPRIO_POLICY_INDICES`);
+            None (the default) picks what measured best for each mode (docs/training.md, "What
+            the policy reads"): True with cameras, False in the privileged mode, where a clone
+            that sees the velocities copies them and stalls. The observation keeps all 28.
         bc_log_std: Gaussian log-std set after BC, in [-5, 1] (DESIGN: about -2).
         critic_warmup_epochs: value-head regression epochs after BC, int >= 0.
         eval_episodes: final evaluation episodes, int >= 1 (held-out seeds).
@@ -163,6 +168,7 @@ class TrainConfig:
     dagger_epochs: int = 10
     dagger_noise: float = 0.0
     privileged: bool = False
+    policy_velocities: bool | None = None
     bc_log_std: float = -2.0
     critic_warmup_epochs: int = 3
     eval_episodes: int = 50
@@ -277,7 +283,9 @@ def config_from_dict(data: dict, source: str | None = None) -> TrainConfig:
             out[key] = _check_real(value, key, (-5, 1, True, True), source)
         elif key in _REALS:
             out[key] = _check_real(value, key, _REALS[key], source)
-        elif key == "privileged":
+        elif key == "policy_velocities" and value is None:
+            out[key] = None
+        elif key in ("privileged", "policy_velocities"):
             if not isinstance(value, bool):
                 raise ConfigError(f"{_where(source, key)} = {value!r} must be true or false")
             out[key] = value

@@ -59,15 +59,20 @@ class EnvSource:
 
 class RelativePoses(gym.ObservationWrapper):
     """The privileged ``state`` in decimetres: object positions about the workspace centre, their
-    quaternions, then each object's position relative to the TCP.
+    quaternions, each object's position relative to the TCP, and that offset seen at millimetre
+    resolution, ``tanh(offset / FOVEA)``.
 
     For the privileged-state policy: an MLP resolves "2 mm left of the cube" far better from a
-    difference it is given than from two absolute positions it must subtract (measured on Stack,
-    docs/training.md). Reads the raw ``proprio`` (TCP at ``[7:10]``), so it wraps the env before
-    :class:`~evovla_sb3.data.stats.NormalizeProprio`.
+    difference it is given than from two absolute positions it must subtract, and better still
+    from the saturating "fovea" copy, which spends its range on the last centimetre (measured on
+    Stack: 3/20 without it, 20/20 with it, docs/training.md). Nothing is divided by a data
+    standard deviation: quaternion entries the demos hold still would otherwise turn a 1 degree
+    tilt into a ten-sigma input. Reads the raw ``proprio`` (TCP at ``[7:10]``), so it wraps the
+    env before :class:`~evovla_sb3.data.stats.NormalizeProprio`.
     """
 
     SCALE = 10.0  # m -> dm: offsets of a few cm become inputs of order 0.1-1
+    FOVEA = 0.01  # m: offsets within about a centimetre span most of the fovea's (-1, 1)
     ORIGIN = np.array([0.33, 0.0, 0.0], np.float32)  # m, centre of the tasks' workspace
 
     def __init__(self, env: gym.Env):
@@ -75,8 +80,10 @@ class RelativePoses(gym.ObservationWrapper):
         space = env.observation_space["state"]
         n = space.shape[0] // 7
         self._n = n
-        low = np.concatenate([space.low, np.full(3 * n, -np.inf, np.float32)])
-        high = np.concatenate([space.high, np.full(3 * n, np.inf, np.float32)])
+        inf, one = np.full(3 * n, np.inf, np.float32), np.ones(3 * n, np.float32)
+        # poses as given, offsets (dm, unbounded), fovea (tanh, within +-1)
+        low = np.concatenate([space.low, -inf, -one])
+        high = np.concatenate([space.high, inf, one])
         spaces_ = dict(env.observation_space.spaces)
         spaces_["state"] = gym.spaces.Box(low, high, dtype=np.float32)
         self.observation_space = gym.spaces.Dict(spaces_)
@@ -89,8 +96,9 @@ class RelativePoses(gym.ObservationWrapper):
         rel = poses[..., :3] - np.asarray(proprio, np.float32)[..., None, 7:10]
         poses[..., :3] = (poses[..., :3] - cls.ORIGIN) * cls.SCALE
         flat = poses.reshape(*state.shape[:-1], -1)
+        fovea = np.tanh(rel / cls.FOVEA).reshape(*state.shape[:-1], -1)
         rel = (rel * cls.SCALE).reshape(*state.shape[:-1], -1)
-        return np.concatenate([flat, rel], axis=-1).astype(np.float32)
+        return np.concatenate([flat, rel, fovea], axis=-1).astype(np.float32)
 
     def observation(self, observation: dict) -> dict:
         out = dict(observation)

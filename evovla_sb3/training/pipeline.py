@@ -345,13 +345,20 @@ def _check_same_policy(bundle: Bundle, config: TrainConfig) -> None:
 def policy_kwargs_for(config: TrainConfig) -> dict:
     """EvoVLAPolicy's arguments for ``config``: the pixel policy, or the privileged-state MLP
     (wider vector encoders and a 2 x 512 actor trunk: it must resolve millimetres)."""
+    from evovla_sb3.policies.extractor import PROPRIO_POLICY_INDICES
+
     kwargs = dict(backbone=config.backbone, chunk_size=CHUNK_SIZE, features_dim=config.features_dim)
+    extractor: dict = {}
+    velocities = config.policy_velocities
+    if velocities is None:
+        velocities = not config.privileged
+    if not velocities:
+        extractor["proprio_indices"] = PROPRIO_POLICY_INDICES
     if config.privileged:
-        kwargs.update(
-            allow_privileged=True,
-            features_extractor_kwargs=dict(vector_dim=256),
-            net_arch=dict(pi=[512, 512], vf=[256]),
-        )
+        kwargs.update(allow_privileged=True, net_arch=dict(pi=[512, 512], vf=[256]))
+        extractor["vector_dim"] = 256
+    if extractor:
+        kwargs["features_extractor_kwargs"] = extractor
     return kwargs
 
 
