@@ -51,6 +51,14 @@ TRIALS: dict[str, tuple[str, dict]] = {
         "evovla_obs with 60 BC epochs",
         {"baseline": "evovla", "demos": 50, "bc_epochs": 60},
     ),
+    "evovla_obs_epochs40": (
+        "evovla_obs with 40 BC epochs",
+        {"baseline": "evovla", "demos": 50, "bc_epochs": 40},
+    ),
+    "evovla_obs_px96": (
+        "evovla_obs at 96 px (about 7 mm per pixel in the third-person view)",
+        {"baseline": "evovla", "demos": 50, "image_size": 96},
+    ),
     "evovla_obs_small": (
         "evovla_obs with 20 demos and 20 evaluation episodes (Block Bridge within a session)",
         {"baseline": "evovla", "demos": 20, "eval_episodes": 20, "bc_eval_episodes": 20},
@@ -63,9 +71,17 @@ TRIALS: dict[str, tuple[str, dict]] = {
         "privileged with 150 BC epochs",
         {"demos": 50, "privileged": True, "bc_epochs": 150},
     ),
+    "privileged_epochs300": (
+        "privileged with 300 BC epochs",
+        {"demos": 50, "privileged": True, "bc_epochs": 300},
+    ),
     "privileged_demos100": (
         "privileged with 100 demos",
         {"demos": 100, "privileged": True, "bc_epochs": 60},
+    ),
+    "privileged_demos100_epochs150": (
+        "privileged with 100 demos and 150 BC epochs",
+        {"demos": 100, "privileged": True, "bc_epochs": 150},
     ),
     "privileged_vel": (
         "privileged, the policy reading proprio's velocities too",
