@@ -59,6 +59,10 @@ TRIALS: dict[str, tuple[str, dict]] = {
         "evovla_obs at 96 px (about 7 mm per pixel in the third-person view)",
         {"baseline": "evovla", "demos": 50, "image_size": 96},
     ),
+    "evovla_obs_px96_epochs60": (
+        "evovla_obs at 96 px with 60 BC epochs",
+        {"baseline": "evovla", "demos": 50, "image_size": 96, "bc_epochs": 60},
+    ),
     "evovla_obs_small": (
         "evovla_obs with 20 demos and 20 evaluation episodes (Block Bridge within a session)",
         {"baseline": "evovla", "demos": 20, "eval_episodes": 20, "bc_eval_episodes": 20},
