@@ -30,6 +30,8 @@ from evovla_sb3.training.pipeline import run_training
 BASE = {"baseline": "bc_ppo", "total_steps": 0, "eval_episodes": 50, "bc_eval_episodes": 50}
 # (a trial may override the baseline: evovla_obs clones onto the evovla policy's observation)
 DAGGER = {"dagger_rounds": 3, "dagger_episodes": 12, "dagger_epochs": 8}
+EVOVLA = {"baseline": "evovla", "demos": 50}  # the evovla baseline's observation
+PRIVILEGED = {"demos": 50, "privileged": True, "bc_epochs": 60}
 #: name -> (what it tests, overrides on BASE)
 TRIALS: dict[str, tuple[str, dict]] = {
     "bc": ("the first version's BC: 20 demos, 20 epochs", {"demos": 20, "bc_epochs": 20}),
@@ -41,59 +43,41 @@ TRIALS: dict[str, tuple[str, dict]] = {
     "dagger_px96": ("DAgger at 96 px", {"demos": 50, "image_size": 96, **DAGGER}),
     "evovla_obs": (
         "50 demos, the evovla baseline's observation (+ SAR stage, LHM memory, instruction)",
-        {"baseline": "evovla", "demos": 50},
+        EVOVLA,
     ),
     "evovla_obs_pose": (
         "evovla_obs, the policy reading proprio's pose only (no velocities)",
-        {"baseline": "evovla", "demos": 50, "policy_velocities": False},
+        {**EVOVLA, "policy_velocities": False},
     ),
-    "evovla_obs_epochs60": (
-        "evovla_obs with 60 BC epochs",
-        {"baseline": "evovla", "demos": 50, "bc_epochs": 60},
-    ),
-    "evovla_obs_epochs40": (
-        "evovla_obs with 40 BC epochs",
-        {"baseline": "evovla", "demos": 50, "bc_epochs": 40},
-    ),
+    "evovla_obs_epochs60": ("evovla_obs with 60 BC epochs", {**EVOVLA, "bc_epochs": 60}),
+    "evovla_obs_epochs40": ("evovla_obs with 40 BC epochs", {**EVOVLA, "bc_epochs": 40}),
     "evovla_obs_px96": (
         "evovla_obs at 96 px (about 7 mm per pixel in the third-person view)",
-        {"baseline": "evovla", "demos": 50, "image_size": 96},
+        {**EVOVLA, "image_size": 96},
     ),
     "evovla_obs_px96_epochs60": (
         "evovla_obs at 96 px with 60 BC epochs",
-        {"baseline": "evovla", "demos": 50, "image_size": 96, "bc_epochs": 60},
+        {**EVOVLA, "image_size": 96, "bc_epochs": 60},
     ),
     "evovla_obs_small": (
         "evovla_obs with 20 demos and 20 evaluation episodes (Block Bridge within a session)",
-        {"baseline": "evovla", "demos": 20, "eval_episodes": 20, "bc_eval_episodes": 20},
+        {**EVOVLA, "demos": 20, "eval_episodes": 20, "bc_eval_episodes": 20},
     ),
-    "privileged": (
-        "privileged state (proprio + object poses), MLP",
-        {"demos": 50, "privileged": True, "bc_epochs": 60},
-    ),
-    "privileged_epochs150": (
-        "privileged with 150 BC epochs",
-        {"demos": 50, "privileged": True, "bc_epochs": 150},
-    ),
-    "privileged_epochs300": (
-        "privileged with 300 BC epochs",
-        {"demos": 50, "privileged": True, "bc_epochs": 300},
-    ),
-    "privileged_demos100": (
-        "privileged with 100 demos",
-        {"demos": 100, "privileged": True, "bc_epochs": 60},
-    ),
+    "privileged": ("privileged state (proprio + object poses), MLP", PRIVILEGED),
+    "privileged_epochs150": ("privileged with 150 BC epochs", {**PRIVILEGED, "bc_epochs": 150}),
+    "privileged_epochs300": ("privileged with 300 BC epochs", {**PRIVILEGED, "bc_epochs": 300}),
+    "privileged_demos100": ("privileged with 100 demos", {**PRIVILEGED, "demos": 100}),
     "privileged_demos100_epochs150": (
         "privileged with 100 demos and 150 BC epochs",
-        {"demos": 100, "privileged": True, "bc_epochs": 150},
+        {**PRIVILEGED, "demos": 100, "bc_epochs": 150},
     ),
     "privileged_vel": (
         "privileged, the policy reading proprio's velocities too",
-        {"demos": 50, "privileged": True, "bc_epochs": 60, "policy_velocities": True},
+        {**PRIVILEGED, "policy_velocities": True},
     ),
     "privileged_dagger": (
         "privileged state + DAgger 3 x 12",
-        {"demos": 50, "privileged": True, "bc_epochs": 60, **DAGGER, "dagger_epochs": 20},
+        {**PRIVILEGED, **DAGGER, "dagger_epochs": 20},
     ),
 }
 

@@ -284,3 +284,16 @@ def test_policies_read_the_velocities_with_cameras_only_by_default():
     ]:
         extractor = policy_kwargs_for(config_from_dict(data)).get("features_extractor_kwargs", {})
         assert (extractor.get("proprio_indices") == PROPRIO_POLICY_INDICES) is pose_only, data
+
+
+def test_velocity_setting_compares_by_its_effect_in_bundle_shapes():
+    from types import SimpleNamespace
+
+    from evovla_sb3.training.bundle import shape_diff
+
+    privileged = {"baseline": "bc_ppo", "privileged": True}
+    unset = SimpleNamespace(config=config_from_dict(privileged))
+    assert shape_diff(unset, config_from_dict({**privileged, "policy_velocities": False})) == {}
+    diff = shape_diff(unset, config_from_dict({**privileged, "policy_velocities": True}))
+    assert diff == {"policy_velocities": (False, True)}
+    assert config_from_dict({}).reads_velocities is True  # cameras: unset means read them

@@ -166,12 +166,12 @@ class MemoryPool(nn.Module):
         return self.out(th.cat([pooled, count / memory.shape[1]], dim=1))
 
 
-#: the ``proprio`` entries the training pipeline's policies read by default: joints, opening
-#: and TCP pose (the first 14), not the velocities or the force. A clone that sees the
-#: velocities copies them (the expert's next action is close to its last one, which the velocity
-#: shows) and stalls once its own actions slow it down: a privileged-state clone on Stack went
-#: from 20/20 to 0/20 with the velocities, 16/20 with the force (docs/training.md, "What the
-#: policy reads")
+#: the ``proprio`` pose entries (joints, opening and TCP pose, the first 14), which the
+#: training pipeline's privileged-state policies read by default instead of all 28
+#: (``TrainConfig.policy_velocities``). A clone that sees the velocities copies them (the
+#: expert's next action is close to its last one, which the velocity shows) and stalls once its
+#: own actions slow it down: a privileged-state clone on Stack went from 20/20 to 0/20 with the
+#: velocities, 16/20 with the force (docs/training.md, "What the policy reads")
 PROPRIO_POLICY_INDICES = tuple(range(PROPRIO_LAYOUT["tcp_quat"].stop))
 
 

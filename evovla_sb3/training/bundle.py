@@ -273,9 +273,11 @@ def load_bundle(path: str | Path) -> Bundle:
         missing = [f for f in meta["files"] if not (path / f).is_file()]
         if missing:
             raise BundleError(f"{path} is incomplete: missing {missing}")
-        config = config_from_dict(
-            json.loads((path / "train_config.json").read_text()), str(path / "train_config.json")
-        )
+        saved = json.loads((path / "train_config.json").read_text())
+        # bundles saved before policy_velocities existed read all 28 proprio entries
+        if isinstance(saved, dict):
+            saved.setdefault("policy_velocities", True)
+        config = config_from_dict(saved, str(path / "train_config.json"))
         shaping_json = json.loads((path / "shaping_config.json").read_text())
         shaping_config = None if shaping_json is None else ShapingConfig.from_dict(shaping_json)
         stats = json.loads((path / "normalization.json").read_text())
@@ -341,9 +343,14 @@ SHAPE_FIELDS = (
 POLICY_FIELDS = tuple(k for k in SHAPE_FIELDS if k != "task")
 
 
+def _shape_view(config: TrainConfig) -> dict:
+    # the velocities field compares by its effect (unset resolves per mode)
+    return {**config.to_dict(), "policy_velocities": config.reads_velocities}
+
+
 def shape_diff(bundle: Bundle, config: TrainConfig, fields=SHAPE_FIELDS) -> dict[str, tuple]:
     """``{field: (bundle's value, config's value)}`` for the ``fields`` where they differ."""
-    theirs, ours = bundle.config.to_dict(), config.to_dict()
+    theirs, ours = _shape_view(bundle.config), _shape_view(config)
     return {k: (theirs.get(k), ours.get(k)) for k in fields if theirs.get(k) != ours.get(k)}
 
 

@@ -184,6 +184,15 @@ class TrainConfig:
     backbone: str = "cnn"
     features_dim: int = 256
     device: str = "cpu"
+
+    @property
+    def reads_velocities(self) -> bool:
+        """Whether the policy reads proprio's velocities: ``policy_velocities``, or when unset
+        True with cameras and False in the privileged mode."""
+        if self.policy_velocities is None:
+            return not self.privileged
+        return self.policy_velocities
+
     ppo: PPOSettings = field(default_factory=PPOSettings)
 
     def to_dict(self) -> dict[str, Any]:

@@ -349,10 +349,7 @@ def policy_kwargs_for(config: TrainConfig) -> dict:
 
     kwargs = dict(backbone=config.backbone, chunk_size=CHUNK_SIZE, features_dim=config.features_dim)
     extractor: dict = {}
-    velocities = config.policy_velocities
-    if velocities is None:
-        velocities = not config.privileged
-    if not velocities:
+    if not config.reads_velocities:
         extractor["proprio_indices"] = PROPRIO_POLICY_INDICES
     if config.privileged:
         kwargs.update(allow_privileged=True, net_arch=dict(pi=[512, 512], vf=[256]))
