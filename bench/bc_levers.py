@@ -59,6 +59,19 @@ TRIALS: dict[str, tuple[str, dict]] = {
         "evovla_obs at 96 px with 60 BC epochs",
         {**EVOVLA, "image_size": 96, "bc_epochs": 60},
     ),
+    "evovla_obs_dagger": ("evovla_obs + DAgger 3 x 12", {**EVOVLA, **DAGGER}),
+    "evovla_obs_px96_dagger": (
+        "evovla_obs at 96 px + DAgger 3 x 12",
+        {**EVOVLA, "image_size": 96, **DAGGER},
+    ),
+    "evovla_obs_dagger5": (
+        "evovla_obs + DAgger 5 x 12",
+        {**EVOVLA, **DAGGER, "dagger_rounds": 5},
+    ),
+    "evovla_obs_dagger_ensemble": (
+        "evovla_obs + DAgger 3 x 12 rolled out by the temporal ensemble",
+        {**EVOVLA, **DAGGER, "executor": "ensemble"},
+    ),
     "evovla_obs_small": (
         "evovla_obs with 20 demos and 20 evaluation episodes (Block Bridge within a session)",
         {**EVOVLA, "demos": 20, "eval_episodes": 20, "bc_eval_episodes": 20},
@@ -79,6 +92,14 @@ TRIALS: dict[str, tuple[str, dict]] = {
         "privileged state + DAgger 3 x 12",
         {**PRIVILEGED, **DAGGER, "dagger_epochs": 20},
     ),
+    "privileged_epochs150_dagger": (
+        "privileged, 150 BC epochs + DAgger 3 x 12",
+        {**PRIVILEGED, "bc_epochs": 150, **DAGGER, "dagger_epochs": 20},
+    ),
+    "privileged_epochs150_dagger_ensemble": (
+        "privileged, 150 BC epochs + DAgger 3 x 12 rolled out by the temporal ensemble",
+        {**PRIVILEGED, "bc_epochs": 150, **DAGGER, "dagger_epochs": 20, "executor": "ensemble"},
+    ),
 }
 
 
@@ -92,10 +113,14 @@ def run_trial(task: str, name: str, results: Path, runs: Path, cache: Path, cons
     t0 = time.perf_counter()
     report = run_training(config, out, cache=cache, console=console)
     wall = time.perf_counter() - t0
-    ensemble, _ = evaluate_bundle(
-        out / "final", task, config.eval_episodes, _eval_seed(config), executor="ensemble"
-    )
-    final = report["final"]
+    # both executors on the same held-out seeds; the run's own final evaluation is one of them
+    evals = {config.executor: report["final"]}
+    for executor in ("first", "ensemble"):
+        if executor not in evals:
+            evals[executor] = evaluate_bundle(
+                out / "final", task, config.eval_episodes, _eval_seed(config), executor=executor
+            )[0]
+    final, ensemble = evals["first"], evals["ensemble"]
     row = {
         "task": task,
         "trial": name,

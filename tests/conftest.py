@@ -26,6 +26,7 @@ TINY_TRAIN = {
     "calibrate_epochs": 1,
     "near_miss_episodes": 0,
     "bc_epochs": 2,
+    "dagger_rounds": 0,  # DAgger has its own tests (test_dagger.py, test_training.py)
     "critic_warmup_epochs": 1,
     "eval_episodes": 2,
     "bc_eval_episodes": 2,

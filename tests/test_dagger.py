@@ -94,6 +94,30 @@ def test_dagger_rows_chunk_the_labels_of_each_trajectory(venv):
     np.testing.assert_allclose(rows.chunks[start, 1], rows.chunks[start + 1, 0])
 
 
+def test_an_executor_is_reset_per_batch_and_told_of_finished_episodes(venv):
+    """DAgger rolls out the executor the evaluation uses, with its history kept per episode."""
+
+    class Recorder:
+        def __init__(self):
+            self.resets, self.done_calls = [], 0
+
+        def reset(self, n):
+            self.resets.append(n)
+
+        def episode_done(self, dones):
+            self.done_calls += 1
+
+        def __call__(self, obs):
+            return np.zeros((2, 7), np.float32)
+
+    executor = Recorder()
+    data = collect_dagger(venv, ExpertLabeller(venv), executor, 3, beta=1.0, seed=0)
+    assert executor.resets == [2, 2]  # episodes 0-1, then 2
+    # one call per executed step of each batch (the longest episode of the batch)
+    lengths = [stop - start for start, stop in data.episodes()]
+    assert executor.done_calls == max(lengths[:2]) + lengths[2]
+
+
 def test_bad_requests_are_refused(venv):
     labeller = ExpertLabeller(venv)
     with pytest.raises(DaggerError, match="episodes=0"):

@@ -42,7 +42,7 @@ pytestmark = [
 SKIP = {
     "python3 -m venv .venv && . .venv/bin/activate && pip install -e .[dev] && evovla train": (
         "creates a virtual environment and installs from the package index, then the full "
-        "main job (about 20 CPU-minutes on 2 cores); the tiny `evovla train` runs in "
+        "main job (about 30 CPU-minutes on 2 cores); the tiny `evovla train` runs in "
         "test_cli_train.py and before the deploy commands here"
     ),
     "python3 -m venv .venv && . .venv/bin/activate && pip install -q -e .[dev] && pytest": (
@@ -55,7 +55,7 @@ SKIP = {
     "pytest": "the whole fast test suite, this module included",
     "pytest -m slow": "the slow test suite (50-seed expert sweeps), this module included",
     "evovla train": (
-        "the full main job (about 20 CPU-minutes on 2 cores); the deploy commands here run on the "
+        "the full main job (about 30 CPU-minutes on 2 cores); the deploy commands here run on the "
         "bundle of a tiny `evovla train --config` run at the same path, runs/evovla/final"
     ),
     "evovla stages discover --task stack --demos demos/stack --out stack.json --backend gemini": (

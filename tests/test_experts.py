@@ -92,10 +92,10 @@ def test_expert_success_rate_over_50_seeds(task_name, make):
     assert rate >= 0.95
 
 
-def _run_with(env, seed, edit=None, cap=None):
+def _run_with(env, seed, edit=None, cap=None, **expert_kwargs):
     """Run the expert, letting ``edit(expert, action, t)`` change each action; last info."""
     env.reset(seed=seed)
-    expert = ScriptedExpert(env)
+    expert = ScriptedExpert(env, **expert_kwargs)
     for t in range(cap or env.spec.max_episode_steps):
         action = expert.act()
         if edit is not None:
@@ -106,8 +106,10 @@ def _run_with(env, seed, edit=None, cap=None):
     return expert, info
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_expert_regrasps_after_a_forced_drop(make, seed):
+@pytest.mark.parametrize(
+    ("seed", "kwargs"), [(0, {}), (1, {}), (0, {"floor": False, "follow": True})]
+)
+def test_expert_regrasps_after_a_forced_drop(make, seed, kwargs):
     env = make("stack", obs_mode="state")
     forced = []
 
@@ -117,10 +119,31 @@ def test_expert_regrasps_after_a_forced_drop(make, seed):
             action[6] = 1.0  # the cube falls out of the hand
             forced.append(t)
 
-    expert, info = _run_with(env, seed, open_hand_while_carrying)
+    expert, info = _run_with(env, seed, open_hand_while_carrying, **kwargs)
     assert len(forced) == 4
     assert expert.regressions >= 1  # it noticed and went back to the approach
     assert info["is_success"] and info["stage_gt"] == env.unwrapped.num_stages - 1
+
+
+def test_following_labeller_picks_up_where_another_policy_is(make):
+    """A labeller started mid-episode labels the state the physics shows, not the first one."""
+    env = make("stack", obs_mode="state")
+    env.reset(seed=0)
+    actor = ScriptedExpert(env)
+    while not (actor.state_name == "cube_b/carry" and actor.steps >= 3):
+        env.step(actor.act())  # the cube is grasped and lifted
+    follower = ScriptedExpert(env, floor=False, follow=True)
+    follower.act()
+    assert follower.state_name == "cube_b/carry"
+    plain = ScriptedExpert(env, floor=False)
+    plain.act()
+    assert plain.state_name == "cube_b/approach"  # only goes back, so it starts over
+    # and it labels the rest of the episode through to success
+    for _ in range(env.spec.max_episode_steps):
+        _, _, terminated, truncated, info = env.step(follower.act())
+        if terminated or truncated:
+            break
+    assert info["is_success"]
 
 
 def test_expert_redoes_a_move_whose_object_was_knocked_off(make):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -224,9 +225,9 @@ def test_demo_cache_key_carries_the_simulator_fingerprint():
 
 
 def test_privileged_dagger_run_end_to_end(tmp_path):
-    """The privileged-state policy through the same `evovla train` path, with a DAgger round:
-    rollouts recorded (labels apart from executed actions), a bundle that evaluates with
-    either executor."""
+    """The privileged-state policy through the same `evovla train` path, with a DAgger round
+    rolled out by the temporal ensemble: rollouts recorded (labels apart from executed actions),
+    a bundle that evaluates with either executor."""
     from conftest import TINY_TRAIN
 
     from evovla_sb3.evaluation.checkpoint import EVAL_SEED_OFFSET, evaluate_bundle
@@ -241,9 +242,11 @@ def test_privileged_dagger_run_end_to_end(tmp_path):
             "dagger_rounds": 1,
             "dagger_episodes": 2,
             "dagger_epochs": 1,
+            "executor": "ensemble",
         }
     )
     report = run_training(cfg, tmp_path / "run", cache=tmp_path / "cache")
+    assert report["final"]["executor"] == "ensemble"
     (summary,) = report["bc"]["dagger"]
     assert summary["round"] == 1 and summary["episodes"] == 2
     assert report["bc"]["samples"] == report["bc"]["demo_samples"] + summary["rows"]
@@ -297,3 +300,27 @@ def test_velocity_setting_compares_by_its_effect_in_bundle_shapes():
     diff = shape_diff(unset, config_from_dict({**privileged, "policy_velocities": True}))
     assert diff == {"policy_velocities": (False, True)}
     assert config_from_dict({}).reads_velocities is True  # cameras: unset means read them
+
+
+@pytest.mark.parametrize("path", sorted((Path(__file__).parents[1] / "configs").glob("*.toml")))
+def test_shipped_configs_are_valid_train_configs(path):
+    """The recipes in configs/ load as TrainConfigs (an unknown key or bad value fails here)."""
+    pytest.importorskip("tomllib")
+    from evovla_sb3.configfile import read_mapping
+
+    data = read_mapping(path, ValueError, "config file")
+    config = config_from_dict(data)
+    assert {k: getattr(config, k) for k in data} == data
+
+
+def test_dagger_on_envs_from_a_source_is_refused_before_any_work(tmp_path):
+    """A robot has no scripted expert to label with: the default DAgger rounds name the fix."""
+    from conftest import TINY_TRAIN
+
+    from evovla_sb3.training.pipeline import TrainInputError, run_training
+
+    cfg = config_from_dict({**TINY_TRAIN, "dagger_rounds": 3})
+    with pytest.raises(TrainInputError, match="set dagger_rounds = 0"):
+        run_training(cfg, tmp_path / "run", cache=tmp_path / "cache", source=object())
+    assert not (tmp_path / "run").exists()
+    assert TrainConfig().dagger_rounds == 3  # the default `evovla train` runs DAgger

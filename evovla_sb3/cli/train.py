@@ -97,8 +97,8 @@ def train_command(
 ) -> None:
     """Train a policy: demos, stage dictionary, evaluator (cached), BC warm start, PPO, report.
 
-    With no arguments it runs the embedded main job (TrainConfig defaults: Stack, ~20 min on
-    2 CPU cores). Exit 0 when the report is written, 2 on bad input (unknown config key,
+    With no arguments it runs the embedded main job (TrainConfig defaults: Stack, ~30
+    CPU-minutes on 2 cores). Exit 0 when the report is written, 2 on bad input (unknown config key,
     out-of-range value, a --resume checkpoint of another task or policy shape, a missing
     demos folder), checked before any work.
     """

@@ -87,8 +87,9 @@ class ExpertLabeller:
                 f"envs {sorted(set(missing))} have no scripted expert (expert_plan): DAgger "
                 "labels with a Discoverse-L task's expert"
             )
-        # no MIN_STATE_STEPS floor: the label is the action for the state the physics shows
-        self.experts = [ScriptedExpert(env, floor=False) for env in self.envs]
+        # no MIN_STATE_STEPS floor, and forward as well as back to what the physics shows: the
+        # label is the action for the state the learner reached, not for the expert's own path
+        self.experts = [ScriptedExpert(env, floor=False, follow=True) for env in self.envs]
 
     def reset(self, i: int) -> None:
         """Start env ``i``'s expert over (call right after that env reset)."""
@@ -175,7 +176,10 @@ def collect_dagger(
     Args:
         venv: the VecEnv the policy acts in (its DummyVecEnv envs are labelled).
         labeller: an :class:`ExpertLabeller` of the same ``venv``.
-        policy_fn: ``obs -> actions (n_envs, 7)`` in the VecEnv's action space.
+        policy_fn: ``obs -> actions (n_envs, 7)`` in the VecEnv's action space; an executor
+            (:mod:`evovla_sb3.evaluation.executors`) has its ``reset`` called at the start of
+            each batch of episodes and its ``episode_done`` after each step, so the rollouts
+            visit the states the policy reaches as it is evaluated.
         episodes: episodes to collect, int >= 1; episode ``j`` resets from seed ``seed + j``.
         beta: probability, per env and step, that the expert's action is executed, in [0, 1].
         seed: first reset seed; also seeds the mixing and the noise.
@@ -208,6 +212,8 @@ def collect_dagger(
         obs = venv.reset()
         for i in range(n):
             labeller.reset(i)
+        if hasattr(policy_fn, "reset"):
+            policy_fn.reset(n)
         finished = ~active
         outcome = np.zeros(n, bool)
         while not finished.all():
@@ -227,6 +233,8 @@ def collect_dagger(
             acted.append(use_expert[live])
             episode.append((start + np.arange(n))[live])
             obs, reward, dones, infos = venv.step(executed)
+            if hasattr(policy_fn, "episode_done"):
+                policy_fn.episode_done(dones)
             r_e = [float(infos[i].get("reward_extrinsic", reward[i])) for i in range(n)]
             rewards.append(np.asarray(r_e, np.float32)[live])
             r_int.append(

@@ -109,15 +109,18 @@ def finetune_config(
 ):
     """The fine-tuning run's validated TrainConfig: ``base``'s fields (None: the defaults) with
     what the protocol fixes: the task, ``steps`` PPO steps, one env (one robot), the bundle's
-    policy architecture (BC starts from its weights), ``episodes`` final episodes. A robot
-    other than ``sim`` needs ``demos_dir`` (demonstrations recorded on it)."""
+    policy architecture (BC starts from its weights), ``episodes`` final episodes, no DAgger.
+    A robot other than ``sim`` needs ``demos_dir`` (demonstrations recorded on it)."""
     from evovla_sb3.training.bundle import POLICY_FIELDS
     from evovla_sb3.training.config import TrainConfig, config_from_dict
 
     theirs = bundle.config.to_dict()
     data = dataclasses.asdict(base or TrainConfig())
     data.update({key: theirs[key] for key in POLICY_FIELDS})
-    data.update(task=task, total_steps=int(steps), n_envs=1, eval_episodes=int(episodes))
+    # no DAgger: a robot has no scripted expert to label what the policy visits
+    data.update(
+        task=task, total_steps=int(steps), n_envs=1, eval_episodes=int(episodes), dagger_rounds=0
+    )
     if demos_dir is not None:
         data["demos_dir"] = str(demos_dir)
     if robot != "sim" and data.get("demos_dir") is None:

@@ -19,8 +19,10 @@ gripper force; plus the object poses), as far as physics allows (DESIGN.md secti
 * :meth:`ScriptedExpert.act` re-derives its state from the physics every step: a state whose
   precondition fails (the object slipped out of the hand, a placed object was knocked off)
   sends the expert back to the approach of the move that must be redone, and an approach ends
-  as soon as the TCP is in the descent corridor, whichever path brought it there. This makes
-  the expert a labeller for states a learner visits (DAgger, :mod:`evovla_sb3.data.dagger`).
+  as soon as the TCP is in the descent corridor, whichever path brought it there; with
+  ``follow=True`` it also skips forward past every stage the physics shows done (a learner
+  that grasped without stopping where the expert stops). This makes the expert a labeller for
+  states a learner visits (DAgger, :mod:`evovla_sb3.data.dagger`).
 
 ``MIN_STATE_STEPS`` remains a floor on a state's duration (the QC rule of the paper's stage
 dictionaries): the profiles are tuned so that it rarely binds (``ScriptedExpert.floor_waits``
@@ -37,6 +39,7 @@ import numpy as np
 
 from evovla_sb3.envs.arm import FINGER_KP, FINGER_KV, GRIPPER_DOWN
 from evovla_sb3.envs.controller import MAX_ROTATION, MAX_TRANSLATION
+from evovla_sb3.envs.ground_truth import StageTracker
 from evovla_sb3.envs.physics import Physics
 
 MIN_STATE_STEPS = 7
@@ -189,6 +192,13 @@ class ScriptedExpert:
         floor: keep each state at least ``MIN_STATE_STEPS`` steps (default True: the
             demonstrations' QC rule); a labeller of another policy's states turns it off, so
             its label is the action for the state the physics shows, not a wait.
+        follow: also go *forward* to what the physics shows done (default False: the
+            demonstrations' expert only advances when its own state ends). A labeller of
+            another policy's states turns it on: a learner that lifted the cube without coming
+            to rest over it, as the expert does, is labelled "carry", not "approach". Which
+            stages are done is judged by the ground-truth predicates, latched by a private
+            :class:`~evovla_sb3.envs.ground_truth.StageTracker` that forgets everything from
+            the state the expert falls back to (a drop is re-grasped, not skipped).
     """
 
     def __init__(
@@ -198,12 +208,13 @@ class ScriptedExpert:
         rng: np.random.Generator | None = None,
         recover: bool = True,
         floor: bool = True,
+        follow: bool = False,
     ):
         if pacing is not None and rng is None:
             raise ValueError("ScriptedExpert(pacing=...) needs a seeded rng=np.random.Generator")
         self.env = env.unwrapped
         self.pacing, self.rng = pacing, rng
-        self.recover, self.floor = recover, floor
+        self.recover, self.floor, self.follow = recover, floor, follow
         self.plan: list[ExpertState] = []
         self.reset()
 
@@ -221,6 +232,18 @@ class ScriptedExpert:
         self.regressions = 0
         moves = getattr(self.env, "expert_moves", None)
         self._moves = {m.obj: m for m in moves()} if moves is not None else {}
+        self._tracker = self._follow_tracker() if self.follow else None
+
+    def _follow_tracker(self) -> StageTracker:
+        stages = self.env.ground_truth_stages()
+        plan, names = [s.name for s in self.plan], [s.name for s in stages]
+        if plan != names:
+            raise ValueError(
+                f"ScriptedExpert(follow=True) needs {type(self.env).__name__}'s expert plan "
+                f"aligned one to one with its ground-truth stages; plan {plan[:3]}..., stages "
+                f"{names[:3]}... differ"
+            )
+        return StageTracker(stages)
 
     def _enter(self, state: ExpertState, phys: Physics) -> None:
         if state.on_enter is not None:
@@ -273,6 +296,9 @@ class ScriptedExpert:
                 if match(state.name):
                     self.index, self.steps, self._entered = i, 0, False
                     self.regressions += 1
+                    if self._tracker is not None:  # what follows the fallback is to redo
+                        self._tracker.complete[i:] = False
+                        self._tracker.furthest = min(self._tracker.furthest, i - 1)
                     return
         raise ValueError(f"expert plan has no state {name!r} to fall back to")
 
@@ -301,6 +327,10 @@ class ScriptedExpert:
         """Return the next 7-D action in [-1, 1]."""
         phys = self.env.physics
         self._resync(phys)
+        if self._tracker is not None and self.index < len(self.plan):
+            done = self._tracker.update(phys)
+            if done >= self.index:  # the physics shows this state (and maybe more) done
+                self.index, self.steps, self._entered = done + 1, 0, False
         while self.index < len(self.plan):
             state = self.plan[self.index]
             if not self._entered:

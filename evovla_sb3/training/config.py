@@ -105,10 +105,11 @@ class TrainConfig:
         bc_shift: random-shift augmentation of the camera images during BC, px, int in [0, 16]
             (0, the default: none; measured at 4 px on Stack with 20 demos, docs/training.md).
         bc_lr: Adam learning rate of behaviour cloning (and of its DAgger refits), (0, 1).
-        dagger_rounds: DAgger rounds after BC, int >= 0 (0: BC on the demos alone). Each round
+        dagger_rounds: DAgger rounds after BC, int >= 0 (0: BC on the demos alone; default 3,
+            which took the Stack pixel clone from 26% to 54%, docs/training.md). Each round
             rolls the policy out (mixed with the scripted expert), labels every visited state
             with the expert's action (:mod:`evovla_sb3.data.dagger`) and refits BC on the
-            demos plus every round so far.
+            demos plus every round so far. Needs the simulator: 0 for runs on a robot.
         dagger_episodes: episodes rolled out per DAgger round, int >= 1.
         dagger_beta: share of the expert's actions executed in round 1, in [0, 1].
         dagger_beta_decay: factor on that share per later round, in [0, 1].
@@ -131,7 +132,8 @@ class TrainConfig:
             evaluation's held-out seeds, so BC-only and final SR compare episode by episode).
         executor: how evaluations execute the action chunk: ``"first"`` (its first action, the
             one PPO's Gaussian is over) or ``"ensemble"`` (temporal ensembling, ACT; see
-            :mod:`evovla_sb3.evaluation.executors`). PPO's rollouts always act with the first.
+            :mod:`evovla_sb3.evaluation.executors`). DAgger's rollouts act with it too (they
+            visit the states the evaluated policy reaches); PPO's always act with the first.
         eval_every: PPO steps between periodic evaluations, int >= 0 (0: only at the end).
         periodic_eval_episodes: episodes per periodic evaluation, int >= 1.
         checkpoint_every: PPO steps between checkpoint bundles, int >= 0 (0: only at the end).
@@ -161,11 +163,11 @@ class TrainConfig:
     bc_epochs: int = 20
     bc_shift: int = 0
     bc_lr: float = 1e-3
-    dagger_rounds: int = 0
+    dagger_rounds: int = 3
     dagger_episodes: int = 12
     dagger_beta: float = 0.5
     dagger_beta_decay: float = 0.5
-    dagger_epochs: int = 10
+    dagger_epochs: int = 8
     dagger_noise: float = 0.0
     privileged: bool = False
     policy_velocities: bool | None = None

@@ -327,6 +327,7 @@ class _Run:
                 progress.remove_task(bar)
         out = {"step": int(self.model.num_timesteps), "label": label, **result.to_json()}
         out["hr_stage_map"] = self.prepared.stage_map_source
+        out["executor"] = self.config.executor
         return out
 
 
@@ -400,6 +401,12 @@ def run_training(
 
     console = console or Console(stderr=True)
     out, cache = Path(out), cache_root(cache)
+    if source is not None and config.dagger_rounds > 0:
+        raise TrainInputError(
+            f"dagger_rounds = {config.dagger_rounds}: DAgger labels what the policy visits with "
+            "the simulator's scripted expert, which envs from a source (a robot) do not have; "
+            "set dagger_rounds = 0 in the config"
+        )
     bundle = validate_run(config, out, resume)
     init_bundle = None
     if init_from is not None and bundle is None:

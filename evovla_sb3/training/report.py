@@ -71,6 +71,7 @@ def build_report(history: dict, final: dict, config: dict, step: int, extra: dic
             "episodes": n,
             "hr": bc_only.get("hr"),
             "stage_progress": bc_only.get("stage_progress"),
+            "executor": bc_only.get("executor", "first"),
         }
     return {
         "task": config["task"],
@@ -85,6 +86,7 @@ def build_report(history: dict, final: dict, config: dict, step: int, extra: dic
             "hr_above_theta": final.get("hr_above_theta"),
             "stage_progress": final.get("stage_progress"),
             "hr_stage_map": final.get("hr_stage_map"),
+            "executor": final.get("executor", "first"),
         },
         "bc_only": bc_only,
         "sample_efficiency": sample_efficiency(history["evals"], step),

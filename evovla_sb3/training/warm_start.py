@@ -117,6 +117,7 @@ def _dagger(run, data, progress) -> tuple[object, list[dict]]:
     """
     from evovla_sb3.data.dagger import ExpertLabeller, beta_schedule, collect_dagger
     from evovla_sb3.data.stats import Normalizer
+    from evovla_sb3.evaluation.executors import make_executor
     from evovla_sb3.training import bc
 
     config, model = run.config, run.model
@@ -127,8 +128,8 @@ def _dagger(run, data, progress) -> tuple[object, list[dict]]:
     summaries, parts = [], [data]
     offset = int(data.demo_index.max()) + 1 if len(data) else 0
 
-    def policy_fn(obs):
-        return model.predict(obs, deterministic=True)[0]
+    # the rollouts visit the states of the executor the final evaluation uses
+    policy_fn = make_executor(config.executor, model)
 
     for r in range(1, config.dagger_rounds + 1):
         beta = beta_schedule(config.dagger_beta, config.dagger_beta_decay, r)
