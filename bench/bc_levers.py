@@ -2,8 +2,9 @@
 
 Each trial is an ordinary ``evovla train`` run with ``total_steps = 0`` (BC, then the final
 evaluation on the 50 held-out seeds) of the ``bc_ppo`` baseline (``evovla_obs``: the ``evovla``
-one, whose policy also sees the SAR tracker's stage and the LHM memory), plus the overrides
-that name the lever; the bundle is then also evaluated with the temporal-ensemble executor. A
+one, whose policy also sees the SAR tracker's stage and the LHM memory), DAgger off, plus the
+overrides that name the lever; the bundle is then also evaluated with the other executor
+(first action / temporal ensemble), on the same seeds. A
 trial's result (SR with its 95% interval for both executors, per-stage pass rates, wall time
 per phase, DAgger rounds) is written to ``<results>/<task>/<trial>.json`` as soon as it
 finishes; a rerun skips finished trials, so the study resumes where it stopped. The table at the end
@@ -27,7 +28,14 @@ from evovla_sb3.evaluation.checkpoint import evaluate_bundle
 from evovla_sb3.training.config import config_from_dict
 from evovla_sb3.training.pipeline import run_training
 
-BASE = {"baseline": "bc_ppo", "total_steps": 0, "eval_episodes": 50, "bc_eval_episodes": 50}
+# DAgger off unless a trial turns it on (TrainConfig's default is 3 rounds since DAgger helped)
+BASE = {
+    "baseline": "bc_ppo",
+    "total_steps": 0,
+    "eval_episodes": 50,
+    "bc_eval_episodes": 50,
+    "dagger_rounds": 0,
+}
 # (a trial may override the baseline: evovla_obs clones onto the evovla policy's observation)
 DAGGER = {"dagger_rounds": 3, "dagger_episodes": 12, "dagger_epochs": 8}
 EVOVLA = {"baseline": "evovla", "demos": 50}  # the evovla baseline's observation
@@ -67,6 +75,10 @@ TRIALS: dict[str, tuple[str, dict]] = {
     "evovla_obs_dagger5": (
         "evovla_obs + DAgger 5 x 12",
         {**EVOVLA, **DAGGER, "dagger_rounds": 5},
+    ),
+    "evovla_obs_dagger4_beta05": (
+        "evovla_obs + DAgger 4 x 12, the expert acting in half the steps of every round",
+        {**EVOVLA, **DAGGER, "dagger_rounds": 4, "dagger_beta_decay": 1.0},
     ),
     "evovla_obs_dagger_ensemble": (
         "evovla_obs + DAgger 3 x 12 rolled out by the temporal ensemble",
