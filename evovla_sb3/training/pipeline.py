@@ -91,10 +91,18 @@ class Prepared:
 
 
 # ------------------------------------------------------------------------------ validation
-def validate_run(config: TrainConfig, out: Path, resume: bool) -> Bundle | None:
-    """Check the whole request before any work; returns the bundle to resume from (or None)."""
+def validate_run(config: TrainConfig, out: Path, resume: bool, source=None) -> Bundle | None:
+    """Check the whole request before any work; returns the bundle to resume from (or None).
+
+    ``source``: the EnvSource the run will train on (None: the simulator)."""
     from evovla_sb3.policies import BACKBONES
 
+    if source is not None and config.dagger_rounds > 0:
+        raise TrainInputError(
+            f"dagger_rounds = {config.dagger_rounds}: DAgger labels what the policy visits with "
+            "the simulator's scripted expert, which envs from a source (a robot) do not have; "
+            "set dagger_rounds = 0 in the config"
+        )
     if config.backbone not in BACKBONES:
         raise TrainInputError(
             f"backbone = {config.backbone!r} is not a registered backbone; choose one of "
@@ -401,13 +409,7 @@ def run_training(
 
     console = console or Console(stderr=True)
     out, cache = Path(out), cache_root(cache)
-    if source is not None and config.dagger_rounds > 0:
-        raise TrainInputError(
-            f"dagger_rounds = {config.dagger_rounds}: DAgger labels what the policy visits with "
-            "the simulator's scripted expert, which envs from a source (a robot) do not have; "
-            "set dagger_rounds = 0 in the config"
-        )
-    bundle = validate_run(config, out, resume)
+    bundle = validate_run(config, out, resume, source)
     init_bundle = None
     if init_from is not None and bundle is None:
         init_bundle = load_bundle(init_from)  # BundleError: not a bundle
