@@ -28,16 +28,19 @@ from evovla_sb3.evaluation.checkpoint import evaluate_bundle
 from evovla_sb3.training.config import config_from_dict
 from evovla_sb3.training.pipeline import run_training
 
-# DAgger off unless a trial turns it on (TrainConfig's default is 3 rounds since DAgger helped)
+# DAgger off and the first-action executor unless a trial says otherwise: the settings the
+# trials were measured under (TrainConfig now defaults to 4 DAgger rounds and the ensemble)
 BASE = {
     "baseline": "bc_ppo",
     "total_steps": 0,
     "eval_episodes": 50,
     "bc_eval_episodes": 50,
     "dagger_rounds": 0,
+    "executor": "first",
+    "dagger_executor": "first",
 }
 # (a trial may override the baseline: evovla_obs clones onto the evovla policy's observation)
-DAGGER = {"dagger_rounds": 3, "dagger_episodes": 12, "dagger_epochs": 8}
+DAGGER = {"dagger_rounds": 3, "dagger_episodes": 12, "dagger_epochs": 8, "dagger_beta_decay": 0.5}
 EVOVLA = {"baseline": "evovla", "demos": 50}  # the evovla baseline's observation
 PRIVILEGED = {"demos": 50, "privileged": True, "bc_epochs": 60}
 #: name -> (what it tests, overrides on BASE)
@@ -80,9 +83,13 @@ TRIALS: dict[str, tuple[str, dict]] = {
         "evovla_obs + DAgger 4 x 12, the expert acting in half the steps of every round",
         {**EVOVLA, **DAGGER, "dagger_rounds": 4, "dagger_beta_decay": 1.0},
     ),
+    "evovla_obs_dagger4_beta05_epochs4": (
+        "evovla_obs_dagger4_beta05 with 4 BC epochs per refit (the BC phase within 12 minutes)",
+        {**EVOVLA, **DAGGER, "dagger_rounds": 4, "dagger_beta_decay": 1.0, "dagger_epochs": 4},
+    ),
     "evovla_obs_dagger_ensemble": (
         "evovla_obs + DAgger 3 x 12 rolled out by the temporal ensemble",
-        {**EVOVLA, **DAGGER, "executor": "ensemble"},
+        {**EVOVLA, **DAGGER, "executor": "ensemble", "dagger_executor": "ensemble"},
     ),
     "evovla_obs_small": (
         "evovla_obs with 20 demos and 20 evaluation episodes (Block Bridge within a session)",
@@ -110,7 +117,14 @@ TRIALS: dict[str, tuple[str, dict]] = {
     ),
     "privileged_epochs150_dagger_ensemble": (
         "privileged, 150 BC epochs + DAgger 3 x 12 rolled out by the temporal ensemble",
-        {**PRIVILEGED, "bc_epochs": 150, **DAGGER, "dagger_epochs": 20, "executor": "ensemble"},
+        {
+            **PRIVILEGED,
+            "bc_epochs": 150,
+            **DAGGER,
+            "dagger_epochs": 20,
+            "executor": "ensemble",
+            "dagger_executor": "ensemble",
+        },
     ),
 }
 

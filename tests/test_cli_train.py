@@ -21,6 +21,7 @@ from conftest import TINY_TRAIN
 from typer.testing import CliRunner
 
 from evovla_sb3.cli import app
+from evovla_sb3.stages.offline import discovery_fingerprint
 from evovla_sb3.training.bundle import latest_bundle, load_bundle
 
 runner = CliRunner()
@@ -74,7 +75,9 @@ def test_train_writes_report_figures_and_bundles(tiny_run):
     assert latest_bundle(out / "checkpoints").name == f"step_{report['steps']:08d}"
     # the cache holds the prepared inputs for the next run
     assert len(list((cache / "stack").glob("*.evaluator-*.pt"))) == 1
-    assert len(list((cache / "stack").glob("*.dictionary.json"))) == 1
+    (dictionary,) = (cache / "stack").glob("*.dictionary.json")
+    # keyed by the discovery's sources: changed event detection or wording rediscovers
+    assert f"discovery{discovery_fingerprint()}" in dictionary.name
 
 
 def test_eval_with_the_bundle(tiny_run):

@@ -1,4 +1,4 @@
-"""Chunk executors: first action (what PPO trains) and ACT's temporal ensemble."""
+"""Chunk executors: first action and ACT's temporal ensemble, in evaluation and under PPO."""
 
 from __future__ import annotations
 
@@ -6,13 +6,19 @@ import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
+from stable_baselines3 import PPO
+from stable_baselines3.common.vec_env import DummyVecEnv
+from test_policy import SMALL, FakeDictEnv
 
 from evovla_sb3.evaluation.executors import (
+    ChunkEnsemble,
     ExecutorError,
     FirstAction,
     TemporalEnsemble,
     make_executor,
 )
+from evovla_sb3.policies import EvoVLAPolicy
+from evovla_sb3.wrappers import VecTemporalEnsemble
 
 
 class ScriptedPolicy:
@@ -93,3 +99,60 @@ def test_bad_executors_are_refused():
 
     with pytest.raises(ExecutorError, match="use executor 'first'"):
         TemporalEnsemble(Plain())
+
+
+# -- PPO acting through the ensemble ---------------------------------------------------------------
+class Recording(FakeDictEnv):
+    """FakeDictEnv that keeps every action it executes."""
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        self.executed: list[np.ndarray] = []
+
+    def step(self, action):
+        self.executed.append(np.array(action, np.float32))
+        return super().step(action)
+
+
+def test_the_ensemble_state_is_one_class_for_evaluation_and_ppo():
+    ens = ChunkEnsemble(1, chunk_size=3, action_dim=1, decay=0.0)
+    assert ens.newest_weight()[0] == 1.0  # the first step executes the newest chunk alone
+    first = ens.push(np.array([[[0.0], [0.1], [0.2]]]))
+    assert first[0, 0] == 0.0
+    assert ens.newest_weight()[0] == pytest.approx(0.5)
+    np.testing.assert_allclose(ens.push(np.array([[[1.0], [1.1], [1.2]]])), [[0.55]])
+    with pytest.raises(ExecutorError, match="decay=-1"):
+        ChunkEnsemble(1, 3, 1, decay=-1)
+
+
+@pytest.mark.usefixtures("one_torch_thread")
+def test_ppo_through_the_ensemble_stores_its_sample_and_executes_the_mean_of_chunks():
+    envs = [Recording(max_steps=6, terminate_at=None) for _ in range(2)]
+    venv = DummyVecEnv([lambda e=e: e for e in envs])
+    model = PPO(EvoVLAPolicy, venv, n_steps=8, batch_size=8, n_epochs=1, seed=0, device="cpu",
+                policy_kwargs={**SMALL, "chunk_size": 3})  # fmt: skip
+    wrapped = VecTemporalEnsemble(venv, model.policy, decay=0.0)
+    model.set_env(wrapped)
+    _, callback = model._setup_learn(10_000, None)
+    assert model.collect_rollouts(model.env, callback, model.rollout_buffer, model.n_steps)
+    buf = model.rollout_buffer
+    # the log-probabilities are those of the stored first actions under the Gaussian
+    obs = {k: th.as_tensor(v.reshape(-1, *v.shape[2:])) for k, v in buf.observations.items()}
+    actions = th.as_tensor(buf.actions.reshape(-1, 7))
+    with th.no_grad():
+        _, log_prob, _ = model.policy.evaluate_actions(obs, actions)
+    np.testing.assert_allclose(log_prob.numpy(), buf.log_probs.reshape(-1), rtol=1e-5, atol=1e-5)
+    # env 0 executed, per step, the mean of the stored sample and the older chunks' rows
+    with th.no_grad():
+        chunks = model.policy.predict_action_chunk(obs).numpy().reshape(8, 2, 3, 7)[:, 0]
+    x = np.clip(buf.actions[:, 0], -1, 1)
+    executed = np.array(envs[0].executed)
+    np.testing.assert_allclose(executed[0], x[0], atol=1e-6)  # a new episode: the sample alone
+    np.testing.assert_allclose(executed[1], (x[1] + chunks[0, 1]) / 2, atol=1e-5)
+    np.testing.assert_allclose(
+        executed[2], np.clip((x[2] + chunks[1, 1] + chunks[0, 2]) / 3, -1, 1), atol=1e-5
+    )
+    # an episode end (6 steps) drops the history: step 6 executes its sample alone
+    np.testing.assert_allclose(executed[6], x[6], atol=1e-6)
+    assert not np.allclose(executed[3], x[3])
+    model.learn(16)  # and PPO trains through it

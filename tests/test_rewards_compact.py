@@ -163,6 +163,12 @@ def test_checkpoint_errors(tmp_path, no_minilm):
             CompactEvaluator.load(tmp_path / name)
 
 
+@pytest.mark.parametrize("task", ["stack", "jujube_cup", "block_bridge"])
+def test_each_shipped_evaluator_was_calibrated_for_the_shipped_dictionary(task):
+    # a regenerated dictionary (`evovla stages ship`) needs its evaluator recalibrated
+    assert load_default_evaluator(task).matches(load_shipped_dictionary(task))
+
+
 def test_unknown_task():
     with pytest.raises(UnknownTaskError):
         load_default_evaluator("stacking")

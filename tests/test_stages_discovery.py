@@ -14,7 +14,15 @@ from evovla_sb3.data.collect import collect_demos
 from evovla_sb3.data.demos import EVAL_ONLY
 from evovla_sb3.envs import DISCOVERSE_L
 from evovla_sb3.stages.dictionary import StageDictionary, Triplet
-from evovla_sb3.stages.offline import align, expand, merge_repeats, stage_ends
+from evovla_sb3.stages.events import Event
+from evovla_sb3.stages.offline import (
+    align,
+    describe,
+    distinguish,
+    expand,
+    merge_repeats,
+    stage_ends,
+)
 from evovla_sb3.stages.pipeline import discover_folder, load_shipped_dictionary, recall_folder
 from evovla_sb3.stages.qc import check_dictionary, clauses
 from evovla_sb3.stages.recall import (
@@ -26,7 +34,7 @@ from evovla_sb3.stages.recall import (
 )
 
 runner = CliRunner()
-SHIPPED_STAGES = {"stack": 18, "jujube_cup": 18, "block_bridge": 72}
+SHIPPED_STAGES = {"stack": 18, "jujube_cup": 19, "block_bridge": 79}  # one per ground-truth stage
 
 
 @pytest.fixture(scope="module")
@@ -97,6 +105,32 @@ def test_repeated_events_that_read_the_same_become_one_stage():
     labels, firsts = expand(["arrive|arrive|arrive", "arrive", "closed|closed"])
     assert labels == ["arrive"] * 4 + ["closed"] * 2 and firsts == [0, 3, 4]
     assert stage_ends([5, 9, 14, 20, 26, 31], firsts) == [5, 20, 31]
+
+
+def test_repeated_readings_are_told_apart_by_what_was_measured():
+    # an approach in two moves (7 cm, then 4.2 cm above the bar, centred), then a second
+    # hover at the same height: the first two differ by height, the last two stay one stage
+    arrive = dict(kind="arrive", obj="bar_a", offset=0.003, opening=0.06)
+    events = [
+        Event(10, height=0.07, **arrive),
+        Event(20, height=0.042, **arrive),
+        Event(28, height=0.044, **arrive),
+        Event(36, kind="closed", obj="bar_a"),
+    ]
+    described = [describe(e, None, None) for e in events]
+    assert described[0] == described[1] == described[2]  # the event kinds alone read the same
+    told = distinguish(described, events)
+    assert merge_repeats(told) == [[0], [1, 2], [3]]
+    assert "7 cm above the bar A" in told[0].positive and "centred over" in told[0].positive
+    assert told[3] == described[3]  # a stage that reads differently keeps its words
+    assert check_dictionary(StageDictionary("t", "do it", [told[0], told[1], told[3]])) == []
+    # a release and then opening wide: the same event kind, told apart by the finger opening
+    opened = [
+        Event(5, kind="opened", obj="cup", opening=0.048),
+        Event(13, kind="opened", obj="cup", opening=0.08),
+    ]
+    words = distinguish([describe(e, None, None) for e in opened], opened)
+    assert merge_repeats(words) == [[0], [1]] and "8 cm apart" in words[1].positive
 
 
 def test_qc_rejects_a_stage_that_reads_like_the_previous_one():

@@ -43,6 +43,7 @@ from evovla_sb3.training.report import new_history, sample_efficiency
         ({"privileged": 1}, "privileged = 1 must be true or false"),
         ({"policy_velocities": "no"}, "policy_velocities = 'no' must be true or false"),
         ({"executor": "mean"}, "executor = 'mean'; choose one of first, ensemble"),
+        ({"dagger_executor": "mean"}, "dagger_executor = 'mean'; choose one of first, ensemble"),
         ({"dagger_beta": 1.5}, r"dagger_beta = 1.5 is out of range: must be in \[0, 1\]"),
         ({"dagger_episodes": 0}, r"dagger_episodes = 0 is out of range: must be >= 1"),
         ({"bc_lr": 0}, r"bc_lr = 0 is out of range"),
@@ -224,29 +225,43 @@ def test_demo_cache_key_carries_the_simulator_fingerprint():
     assert key.endswith(f"-env{envs_fingerprint()}")  # changed envs never reuse stale demos
 
 
-def test_privileged_dagger_run_end_to_end(tmp_path):
+def test_privileged_dagger_run_end_to_end(tmp_path, monkeypatch):
     """The privileged-state policy through the same `evovla train` path, with a DAgger round
     rolled out by the temporal ensemble: rollouts recorded (labels apart from executed actions),
     a bundle that evaluates with either executor."""
     from conftest import TINY_TRAIN
 
+    from evovla_sb3.data import dagger
     from evovla_sb3.evaluation.checkpoint import EVAL_SEED_OFFSET, evaluate_bundle
     from evovla_sb3.training.pipeline import run_training
+    from evovla_sb3.wrappers import VecTemporalEnsemble
+
+    # DAgger executes its actions (the expert's among them) on the plain training envs: PPO's
+    # ensemble wrapper, put on afterwards, would average them with the policy's chunks
+    collect, stepped_on = dagger.collect_dagger, []
+
+    def recording(venv, *args, **kwargs):
+        stepped_on.append(venv)
+        return collect(venv, *args, **kwargs)
+
+    monkeypatch.setattr(dagger, "collect_dagger", recording)
 
     cfg = config_from_dict(
         {
             **TINY_TRAIN,
             "baseline": "bc_ppo",
             "privileged": True,
-            "total_steps": 0,
             "dagger_rounds": 1,
             "dagger_episodes": 2,
             "dagger_epochs": 1,
             "executor": "ensemble",
+            "dagger_executor": "ensemble",
+            "total_steps": 16,
         }
     )
     report = run_training(cfg, tmp_path / "run", cache=tmp_path / "cache")
     assert report["final"]["executor"] == "ensemble"
+    assert stepped_on and not any(isinstance(v, VecTemporalEnsemble) for v in stepped_on)
     (summary,) = report["bc"]["dagger"]
     assert summary["round"] == 1 and summary["episodes"] == 2
     assert report["bc"]["samples"] == report["bc"]["demo_samples"] + summary["rows"]
@@ -323,4 +338,4 @@ def test_dagger_on_envs_from_a_source_is_refused_before_any_work(tmp_path):
     with pytest.raises(TrainInputError, match="set dagger_rounds = 0"):
         run_training(cfg, tmp_path / "run", cache=tmp_path / "cache", source=object())
     assert not (tmp_path / "run").exists()
-    assert TrainConfig().dagger_rounds == 3  # the default `evovla train` runs DAgger
+    assert TrainConfig().dagger_rounds > 0  # the default `evovla train` runs DAgger

@@ -77,8 +77,9 @@ def test_full_stack_writes_every_key_and_combines_as_eq1(dictionary):
     assert scorer.text_encoder_calls == 2
 
 
-def test_vec_wrapper_matches_the_gymnasium_stack_step_for_step(dictionary):
-    cfg = small_config()
+@pytest.mark.parametrize("budget", [None, 0.02])
+def test_vec_wrapper_matches_the_gymnasium_stack_step_for_step(dictionary, budget):
+    cfg = small_config(exploration_budget=budget)
     gym_env = shape_env(stack_env(), TinyScorer(), dictionary, cfg)
     venv = VecEvoVLAReward(DummyVecEnv([stack_env]), TinyScorer(), dictionary, cfg)
     venv.seed(3)
@@ -92,6 +93,8 @@ def test_vec_wrapper_matches_the_gymnasium_stack_step_for_step(dictionary):
         assert vreward[0] == pytest.approx(reward, rel=1e-5, abs=1e-7)
         np.testing.assert_allclose(vobs["memory"][0], obs["memory"], rtol=1e-5, atol=1e-6)
         assert vobs["stage"][0] == obs["stage"]
+        if budget is None:
+            assert info["reward_budget"] == 0.0
 
 
 def test_vec_episode_end_scores_terminal_obs_and_resets_that_env(dictionary):

@@ -55,12 +55,12 @@ def eval_command(
         ),
     ] = None,
     executor: Annotated[
-        str,
+        str | None,
         typer.Option(
-            help="Checkpoint bundles: execute the action chunk's first action ('first', what "
-            "PPO trains) or its temporal ensemble ('ensemble')."
+            help="Checkpoint bundles: execute the action chunk's temporal ensemble ('ensemble') "
+            "or its first action ('first'); default: the one the bundle was trained with."
         ),
-    ] = "first",
+    ] = None,
 ) -> None:
     """Roll out POLICY on TASK for EPISODES seeded episodes; print a summary table to stderr.
 
@@ -72,7 +72,7 @@ def eval_command(
     console = Console(stderr=True)
     from evovla_sb3.evaluation.executors import EXECUTORS
 
-    if executor not in EXECUTORS:
+    if executor is not None and executor not in EXECUTORS:
         raise typer.BadParameter(
             f"{executor!r} is not an executor; choose one of {', '.join(EXECUTORS)}",
             param_hint="--executor",
@@ -115,7 +115,7 @@ def _bundle_table(out: dict) -> Table:
 
 
 def _eval_bundle(
-    task, path: Path, episodes, seed, json_out, video, console: Console, executor: str = "first"
+    task, path: Path, episodes, seed, json_out, video, console: Console, executor: str | None = None
 ) -> None:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 

@@ -37,8 +37,10 @@ from evovla_sb3.data.demos import (
 )
 from evovla_sb3.envs import env_id, make_env
 from evovla_sb3.envs.expert import Pacing, ScriptedExpert
+from evovla_sb3.fileio import file_lock
 
 EPISODES_DIR, STAGING_DIR, BUILD_DIR = ".episodes", ".staging", ".build"
+LOCK = ".lock"  # held while a process collects into the folder, removed once it is complete
 PACING_STREAM = 7919  # second seed word of the pacing generator, apart from the env's stream
 CAMERA_KEYS = {"third_person": "image", "wrist": "wrist_image"}
 BUILD_CHUNK = 5  # episodes held in memory at once while the Minari dataset is built
@@ -254,7 +256,24 @@ def collect_demos(
         envs_fingerprint(),
         scene="; ".join(repr(edit) for edit in scene_edits),
     )
-    existing = Manifest.read(root) if root.exists() else None
+    # one collection per folder at a time: a second process waits here, then finds it complete
+    # (or resumes it), instead of both writing the same staging folders
+    with file_lock(root / LOCK) as lock:
+        try:
+            manifest = _collect(root, request, console or Console(stderr=True), scene_edits)
+        except DemosError:
+            lock.unlink(missing_ok=True)  # refused: the folder is left as it was
+            raise
+        # complete: nothing is written to the folder again, so a process still waiting on this
+        # lock file finds the collection complete; the folder keeps no lock behind
+        lock.unlink(missing_ok=True)
+        return manifest
+
+
+def _collect(root: Path, request: Manifest, console: Console, scene_edits: tuple) -> Manifest:
+    """:func:`collect_demos` once it holds the folder's lock."""
+    task, episodes, seed, pacing = request.task, request.episodes, request.seed, request.pacing
+    existing = Manifest.read(root)
     if existing is not None and existing.request() != request.request():
         diff = {
             k: (v, request.request()[k])
@@ -271,14 +290,15 @@ def collect_demos(
             f"{root} already holds a different collection (field: (there, asked)) "
             f"{diff}{hint}; choose another --out or delete the folder"
         )
-    console = console or Console(stderr=True)
     if existing is not None and existing.complete:
         console.print(f"{root}: complete ({episodes} episodes), nothing to do")
         return existing
     root.mkdir(parents=True, exist_ok=True)
     request.write(root)
     done = _committed(root)
-    env = make_env(task, obs_mode="both", image_size=image_size, scene_edits=list(scene_edits))
+    env = make_env(
+        task, obs_mode="both", image_size=request.image_size, scene_edits=list(scene_edits)
+    )
     expert = ScriptedExpert(
         env, pacing=Pacing() if pacing == "random" else None, rng=np.random.default_rng(seed)
     )

@@ -34,6 +34,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 from evovla_sb3.envs.expert import ScriptedExpert
 from evovla_sb3.errors import EvoVLAError
+from evovla_sb3.fileio import atomic_write
 
 __all__ = ["DaggerError", "DaggerRollouts", "ExpertLabeller", "beta_schedule", "collect_dagger"]
 
@@ -141,11 +142,7 @@ class DaggerRollouts:
 
     def save(self, path: str | Path) -> Path:
         """Write seeds, executed actions, labels and outcomes (no images) to ``path`` (.npz)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp.npz")
-        np.savez_compressed(
-            tmp,
+        arrays = dict(
             actions=self.actions,
             expert_actions=self.expert_actions,
             expert_acted=self.expert_acted,
@@ -155,8 +152,8 @@ class DaggerRollouts:
             successes=self.successes,
             beta=np.float64(self.beta),
         )
-        tmp.replace(path)
-        return path
+        # the name ends in .npz, so that numpy does not append it to the temporary file's
+        return atomic_write(path, lambda tmp: np.savez_compressed(tmp, **arrays), suffix=".npz")
 
 
 def collect_dagger(

@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from evovla_sb3.errors import EvoVLAError
+from evovla_sb3.fileio import atomic_write_text
 
 MANIFEST = "manifest.json"
 EVAL_ONLY = "eval_only"
@@ -64,9 +65,7 @@ class Manifest:
         return data
 
     def write(self, root: Path) -> None:
-        tmp = root / (MANIFEST + ".tmp")
-        tmp.write_text(json.dumps(asdict(self), indent=2) + "\n")
-        tmp.replace(root / MANIFEST)
+        atomic_write_text(root / MANIFEST, json.dumps(asdict(self), indent=2) + "\n")
 
     @classmethod
     def read(cls, root: Path) -> Manifest | None:
@@ -89,9 +88,15 @@ def envs_fingerprint() -> str:
     """
     import evovla_sb3.envs as envs
 
-    digest = hashlib.sha256()
     root = Path(envs.__file__).parent
-    for path in sorted(root.rglob("*.py")):
+    return sources_fingerprint(root, sorted(root.rglob("*.py")))
+
+
+def sources_fingerprint(root: Path, paths: list[Path]) -> str:
+    """Short hash of source files (their paths below ``root`` and their bytes): the version of
+    the code that made a cached artefact."""
+    digest = hashlib.sha256()
+    for path in paths:
         digest.update(path.relative_to(root).as_posix().encode())
         digest.update(path.read_bytes())
     return digest.hexdigest()[:12]

@@ -23,7 +23,6 @@ actions, ``T + 1`` for proprio, reset observation included).
 from __future__ import annotations
 
 import json
-import os
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
@@ -33,6 +32,7 @@ import numpy as np
 from gymnasium import spaces
 
 from evovla_sb3.errors import EvoVLAError
+from evovla_sb3.fileio import atomic_write_text
 
 STATS_FILE = "stats.json"
 NORMALIZATION_DIR = Path(__file__).with_name("normalization")
@@ -102,12 +102,7 @@ def compute_stats(demos: Iterable, task: str | None = None, source: str | None =
 
 def save_stats(stats: dict, path: str | Path) -> Path:
     """Write ``stats`` as JSON to ``path`` atomically (a temporary file, then a rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    tmp.write_text(json.dumps(stats, indent=1) + "\n")
-    tmp.replace(path)
-    return path
+    return atomic_write_text(path, json.dumps(stats, indent=1) + "\n")
 
 
 def validate_stats(stats: Any, where: str = "stats") -> dict:

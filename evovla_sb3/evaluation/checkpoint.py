@@ -211,9 +211,12 @@ def evaluate_bundle(
     on_episode=None,
     source=None,
     other_task: bool = False,
-    executor: str = "first",
+    executor: str | None = None,
 ) -> tuple[dict, PolicyEval]:
     """Evaluate a checkpoint bundle on ``task``: ``(json dict, PolicyEval)``.
+
+    ``executor`` (``first`` or ``ensemble``) defaults to the one the bundle was trained and
+    evaluated with (its config's ``executor``).
 
     ``source`` (an :class:`~evovla_sb3.training.envs.EnvSource`) runs it on other envs than our
     simulator (a robot, one env); ``other_task`` allows a task the bundle was not trained on (the
@@ -235,6 +238,7 @@ def evaluate_bundle(
             f"{bundle.task} or a bundle trained on {task}"
         )
     cfg = bundle.config
+    executor = executor or cfg.executor
     evaluator, dictionary = bundle.load_evaluator(), bundle.load_dictionary()
     venv = make_venv(
         task,

@@ -45,6 +45,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from evovla_sb3.fileio import atomic_write
 from evovla_sb3.rewards.scorer import ImageTextScorer, ScorerCheckpointError
 
 __all__ = [
@@ -335,12 +336,8 @@ class CompactEvaluator(ImageTextScorer):
 
     def save(self, path: str | Path) -> Path:
         """Write the checkpoint atomically (temporary file in the same folder, then rename)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
-        torch.save(self.state(), tmp)
-        tmp.replace(path)
-        return path
+        state = self.state()
+        return atomic_write(path, lambda tmp: torch.save(state, tmp))
 
     @classmethod
     def load(cls, path: str | Path, device: str | torch.device = "cpu") -> CompactEvaluator:

@@ -5,6 +5,9 @@ Paper eq. 1 (DESIGN section 5)::
     reward_intrinsic = r_stage + r_cur + r_prog            # unweighted, what V_i learns
     reward           = r_e + rho * reward_intrinsic        # for single-critic baselines
 
+plus, with ``ShapingConfig.exploration_budget`` set, ``r_budget`` <= 0 in the intrinsic sum: what
+``r_cur + r_prog`` paid beyond the budget of the active stage (:mod:`~evovla_sb3.rewards.budget`).
+
 :class:`ShapingConfig` gathers every term's config and the paper's ablation switches;
 :class:`EvoVLAShaping` runs the three terms of :mod:`evovla_sb3.rewards.terms` for ``n`` envs in
 the one order both the VecEnv wrapper and the gymnasium wrapper stack follow:
@@ -15,7 +18,8 @@ the one order both the VecEnv wrapper and the gymnasium wrapper stack follow:
    target -> ``r_cur``, ``r_base``; then records ``z`` for the (possibly new) active target;
 3. LHM steps on the embeddings with ``r_base`` -> ``r_prog`` and the context tokens, then
    trains on step 1's window sums;
-4. :func:`combine`.
+4. the exploration budget charges ``r_cur + r_prog`` to the stage -> ``r_budget``;
+5. :func:`combine`.
 
 The gradient steps (the memory's every ``bptt_steps`` steps, the world models' every
 ``update_every`` steps) run in worker threads during the caller's next env step; the next step
@@ -39,6 +43,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from evovla_sb3.errors import InvalidConfigError
+from evovla_sb3.rewards.budget import ExplorationBudget, check_budget
 from evovla_sb3.rewards.memory import MemoryConfig
 from evovla_sb3.rewards.poe import POEConfig
 from evovla_sb3.rewards.sar import SARConfig
@@ -54,6 +59,7 @@ TERM_KEYS = (
     "reward_curiosity",
     "reward_progress_base",
     "reward_progress",
+    "reward_budget",
     "reward_intrinsic",
 )
 ABLATIONS = ("no_hard_negatives", "no_smoothing", "no_memory", "no_poe")
@@ -70,14 +76,19 @@ def check_rho(rho) -> float:
     return float(rho)
 
 
-def combine(r_e, r_stage, r_cur, r_prog, rho: float) -> tuple[np.ndarray, np.ndarray]:
-    """``(r_e + rho * intrinsic, intrinsic)`` with ``intrinsic = r_stage + r_cur + r_prog``.
+def combine(r_e, r_stage, r_cur, r_prog, rho: float, r_budget=0.0) -> tuple[np.ndarray, np.ndarray]:
+    """``(r_e + rho * intrinsic, intrinsic)``, ``intrinsic = r_stage + r_cur + r_prog + r_budget``.
 
     >>> shaped, intrinsic = combine(1.0, 0.05, 0.1, 0.02, rho=0.6)
     >>> round(float(intrinsic), 6), round(float(shaped), 6)  # 0.17; 1 + 0.6 * 0.17
     (0.17, 1.102)
     """
-    intrinsic = np.asarray(r_stage, np.float64) + np.asarray(r_cur) + np.asarray(r_prog)
+    intrinsic = (
+        np.asarray(r_stage, np.float64)
+        + np.asarray(r_cur)
+        + np.asarray(r_prog)
+        + np.asarray(r_budget)
+    )
     return np.asarray(r_e, np.float64) + rho * intrinsic, intrinsic
 
 
@@ -98,6 +109,8 @@ class ShapingConfig:
         torch_threads: torch intra-op threads of the reward models (scorer call, world models,
             memory), int >= 1, or None to keep torch's setting; default 1
             (:mod:`~evovla_sb3.rewards.threads`: their ops are too small to share).
+        exploration_budget: most ``r_cur + r_prog`` paid per stage of an episode, finite >= 0,
+            or None (the paper's reward: no cap); :mod:`~evovla_sb3.rewards.budget`.
     """
 
     rho: float = 0.6
@@ -107,9 +120,11 @@ class ShapingConfig:
     seed: int = 0
     device: str = "cpu"
     torch_threads: int | None = REWARD_THREADS
+    exploration_budget: float | None = None
 
     def __post_init__(self) -> None:
         self.rho = check_rho(self.rho)
+        self.exploration_budget = check_budget(self.exploration_budget)
         self.torch_threads = check_threads(self.torch_threads)
         for name, cls in (("sar", SARConfig), ("poe", POEConfig), ("memory", MemoryConfig)):
             value = getattr(self, name)
@@ -158,6 +173,7 @@ class ShapingConfig:
             "seed": int(self.seed),
             "device": str(self.device),
             "torch_threads": self.torch_threads,
+            "exploration_budget": self.exploration_budget,
         }
 
     @classmethod
@@ -184,7 +200,8 @@ class ShapingConfig:
                 )
             return klass(**value)
 
-        kwargs = {k: data[k] for k in ("rho", "seed", "device", "torch_threads") if k in data}
+        scalars = ("rho", "seed", "device", "torch_threads", "exploration_budget")
+        kwargs = {k: data[k] for k in scalars if k in data}
         return cls(
             sar=sub("sar", SARConfig) or SARConfig(),
             poe=sub("poe", POEConfig),
@@ -232,6 +249,9 @@ class EvoVLAShaping:
             self.progress = ProgressTerm(
                 self.n_envs, mem, seed=cfg.seed, device=cfg.device, threads=threads
             )
+        self.budget = None
+        if cfg.exploration_budget is not None:
+            self.budget = ExplorationBudget(self.n_envs, cfg.exploration_budget)
         text = instruction if instruction is not None else dictionary.task_description
         self.instruction = scorer.encode_texts([text])[0]
 
@@ -259,6 +279,8 @@ class EvoVLAShaping:
         self.stage.reset(mask)
         if self.progress is not None:
             self.progress.reset(mask)
+        if self.budget is not None:
+            self.budget.reset(mask)
         if self.curiosity is not None:
             self.curiosity.reset(mask)
             if read is not None:
@@ -329,13 +351,17 @@ class EvoVLAShaping:
             out["memory"], out["memory_mask"] = mem["context"], mem["mask"]
         if self.curiosity is not None:
             self.curiosity.launch()  # its gradient step overlaps the env step
+        r_budget = np.zeros(n)
+        if self.budget is not None:
+            r_budget = self.budget.step(np.asarray(r_cur) + r_prog, sar["advanced"])
         shaped, intrinsic = combine(
-            out["reward_extrinsic"], sar["r_stage"], r_cur, r_prog, self.config.rho
+            out["reward_extrinsic"], sar["r_stage"], r_cur, r_prog, self.config.rho, r_budget
         )
         out.update(
             reward_curiosity=np.asarray(r_cur, np.float64),
             reward_progress_base=np.asarray(r_base, np.float64),
             reward_progress=r_prog,
+            reward_budget=r_budget,
             reward_intrinsic=intrinsic,
             reward=shaped,
         )

@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from evovla_sb3.errors import EvoVLAError
+from evovla_sb3.fileio import atomic_write_text
 
 TRIPLET_FIELDS = ("positive", "negative", "hard_negative")
 _STAGE_KEY = re.compile(r"^stage_(\d+)$")
@@ -108,12 +109,7 @@ class StageDictionary:
 
     def save(self, path: str | Path) -> Path:
         """Write the dictionary as indented JSON (atomically: temp file, then rename)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(json.dumps(self.to_json(), indent=2) + "\n")
-        tmp.replace(path)
-        return path
+        return atomic_write_text(path, json.dumps(self.to_json(), indent=2) + "\n")
 
 
 def _require_str(obj: dict, key: str, path, stage) -> str:

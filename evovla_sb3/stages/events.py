@@ -16,7 +16,7 @@ a simulator contact: only the arrays a training loader sees (``proprio``, ``stat
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -47,6 +47,10 @@ class Event:
         obj: the object the event concerns (held, or the next one to be grasped).
         support: for moves that end holding an object, the object under it, if any.
         short: for moves, True if the move was shorter than 2.5 cm (a small correction).
+        height: m, the TCP's height above ``obj``'s origin once the event holds (None without
+            an object).
+        offset: m, the TCP's distance from ``obj``'s origin in xy once the event holds.
+        opening: m, the finger opening once the event holds.
     """
 
     step: int
@@ -56,6 +60,9 @@ class Event:
     obj: str | None = None
     support: str | None = None
     short: bool = False
+    height: float | None = None
+    offset: float | None = None
+    opening: float | None = None
 
     @property
     def label(self) -> str:
@@ -210,22 +217,32 @@ def detect_events(demo: Demo, object_names: tuple[str, ...]) -> list[Event]:
                 None if obj is None else object_names[obj],
                 None if support is None else object_names[support],
                 short,
+                **_geometry(tcp[step + 1], objects[step + 1], opening[step + 1], obj),
             )
         )
     last = len(demo.actions) - 1
     if not events or events[-1].step < last - 1:
-        events.append(Event(last, "end", obj=events[-1].obj if events else None))
-    else:
-        events[-1] = Event(
-            last,
-            events[-1].kind,
-            events[-1].motion,
-            events[-1].holding,
-            events[-1].obj,
-            events[-1].support,
-            events[-1].short,
+        obj = object_names.index(events[-1].obj) if events and events[-1].obj else None
+        events.append(
+            Event(
+                last,
+                "end",
+                obj=events[-1].obj if events else None,
+                **_geometry(tcp[last + 1], objects[last + 1], opening[last + 1], obj),
+            )
         )
+    else:
+        events[-1] = replace(events[-1], step=last)
     return _dedupe(events)
+
+
+def _geometry(tcp: np.ndarray, objects: np.ndarray, opening: float, obj: int | None) -> dict:
+    """Where the gripper is relative to ``obj`` (Event's ``height``/``offset``/``opening``)."""
+    out = {"opening": float(opening)}
+    if obj is not None:
+        out["height"] = float(tcp[2] - objects[obj, 2])
+        out["offset"] = float(np.linalg.norm(tcp[:2] - objects[obj, :2]))
+    return out
 
 
 def _support_below(positions: np.ndarray, held: int) -> int | None:

@@ -15,15 +15,24 @@ from __future__ import annotations
 
 from collections import Counter
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 
-from evovla_sb3.data.demos import Demo
+from evovla_sb3.data.demos import Demo, sources_fingerprint
 from evovla_sb3.stages.dictionary import StageDictionary, Triplet
 from evovla_sb3.stages.events import Event, detect_events
 
 MATCH, MISMATCH, GAP = 2.0, -1.0, -1.0  # alignment scores
 RUN_SEP = "|"  # joins the event labels of a stage that merged a run of repeated events
+CENTRED = 0.01  # m: a TCP this close to an object's origin in xy is "centred over" it
+
+
+def discovery_fingerprint() -> str:
+    """Short hash of the offline discovery's sources (events and wording): a dictionary cached
+    by another version of them is rediscovered, not reused."""
+    here = Path(__file__).parent
+    return sources_fingerprint(here, [here / "events.py", here / "offline.py"])
 
 
 def _name(obj: str | None) -> str:
@@ -175,6 +184,56 @@ def segment(
     return None if ends is None else stage_ends(ends, firsts)
 
 
+def measured(event: Event, triplet: Triplet) -> Triplet:
+    """``triplet`` restated with the gripper's measured place (or opening), to tell apart
+    consecutive stages that the event kinds alone describe the same way.
+
+    An unheld arrival is worded by the TCP's height above its object and whether it is centred
+    over it (whole centimetres: two arrivals 1.5 cm or more apart never read the same); an
+    opening by how wide the fingers are. Any other event keeps ``triplet``.
+    """
+    o = _name(event.obj)
+    if event.kind in ("arrive", "end") and not event.holding and event.height is not None:
+        height = f"gripper {round(event.height * 100)} cm above {o}"
+        centred = event.offset is not None and event.offset < CENTRED
+        place = (
+            f"gripper centred over {o} within 1 cm"
+            if centred
+            else f"gripper {round(event.offset * 100)} cm to the side of {o}"
+        )
+        flipped = f"gripper beside {o}, not over it" if centred else f"gripper centred over {o}"
+        return Triplet(
+            f"fingers open; {height}; {place}",
+            "gripper far from every object; fingers closed",
+            f"fingers open; {height}; {flipped}",
+        )
+    if event.kind == "opened" and event.opening is not None:
+        # describe() words an opening "fingers open; <contact>; <where>": say how wide
+        width = f"fingers opened {round(event.opening * 100)} cm apart"
+        return Triplet(
+            triplet.positive.replace("fingers open", width, 1),
+            triplet.negative,
+            triplet.hard_negative.replace("fingers open", width, 1),
+        )
+    return triplet
+
+
+def distinguish(described: list[Triplet], events: Sequence[Event]) -> list[Triplet]:
+    """Reword each run of consecutive stages that read the same by what was measured in it
+    (:func:`measured`), so that a stage is merged (:func:`merge_repeats`) only where even the
+    measurements cannot tell it from its neighbour.
+
+    An approach in two moves (above the object, then 15 mm lower to recentre) reads "gripper 3
+    to 10 cm above" twice; merged, the two ground-truth stages become one discovered stage.
+    """
+    out = list(described)
+    for run in merge_repeats(described):
+        if len(run) > 1:
+            for k in run:
+                out[k] = measured(events[k], described[k])
+    return out
+
+
 def merge_repeats(triplets: Sequence[Triplet]) -> list[list[int]]:
     """Runs of consecutive events whose stages read the same: ``[[0], [1, 2, 3], [4], ...]``.
 
@@ -218,6 +277,7 @@ def discover_offline(
         )
         for k, ev in enumerate(exemplar)
     ]
+    described = distinguish(described, exemplar)
     runs = merge_repeats(described)
     firsts = [run[0] for run in runs]
     boundaries = {}

@@ -105,14 +105,16 @@ class TrainConfig:
         bc_shift: random-shift augmentation of the camera images during BC, px, int in [0, 16]
             (0, the default: none; measured at 4 px on Stack with 20 demos, docs/training.md).
         bc_lr: Adam learning rate of behaviour cloning (and of its DAgger refits), (0, 1).
-        dagger_rounds: DAgger rounds after BC, int >= 0 (0: BC on the demos alone; default 3,
-            which took the Stack pixel clone from 26% to 54%, docs/training.md). Each round
+        dagger_rounds: DAgger rounds after BC, int >= 0 (0: BC on the demos alone; default 4,
+            with the expert in half the steps of every round: the Stack pixel clone went from
+            16% to 72% ensembled, docs/training.md). Each round
             rolls the policy out (mixed with the scripted expert), labels every visited state
             with the expert's action (:mod:`evovla_sb3.data.dagger`) and refits BC on the
             demos plus every round so far. Needs the simulator: 0 for runs on a robot.
         dagger_episodes: episodes rolled out per DAgger round, int >= 1.
         dagger_beta: share of the expert's actions executed in round 1, in [0, 1].
-        dagger_beta_decay: factor on that share per later round, in [0, 1].
+        dagger_beta_decay: factor on that share per later round, in [0, 1] (default 1: the
+            same share every round; halving it, 5 rounds collapsed the Stack clone to 0%).
         dagger_epochs: BC epochs over the aggregate after each round, int >= 1.
         dagger_noise: DART noise std on the executed translation/rotation during DAgger
             rollouts (normalized action units), in [0, 1].
@@ -130,10 +132,14 @@ class TrainConfig:
         eval_episodes: final evaluation episodes, int >= 1 (held-out seeds).
         bc_eval_episodes: episodes of the BC-only evaluation before PPO, int >= 1 (the final
             evaluation's held-out seeds, so BC-only and final SR compare episode by episode).
-        executor: how evaluations execute the action chunk: ``"first"`` (its first action, the
-            one PPO's Gaussian is over) or ``"ensemble"`` (temporal ensembling, ACT; see
-            :mod:`evovla_sb3.evaluation.executors`). DAgger's rollouts act with it too (they
-            visit the states the evaluated policy reaches); PPO's always act with the first.
+        executor: how the action chunk is executed: ``"ensemble"`` (the default: temporal
+            ensembling, ACT; :mod:`evovla_sb3.evaluation.executors`) or ``"first"`` (its first
+            action alone). Evaluations and PPO's rollouts act with it; PPO's Gaussian is over
+            the newest chunk's first action either way, and with the ensemble its sample takes
+            that action's place in the mean (:class:`~evovla_sb3.wrappers.VecTemporalEnsemble`).
+        dagger_executor: how DAgger's rollouts execute the learner's chunk, ``"first"`` (the
+            default: the 72% Stack pixel clone was rolled out so) or ``"ensemble"`` (the 94%
+            privileged clone's recipe, ``configs/privileged_clone.toml``).
         eval_every: PPO steps between periodic evaluations, int >= 0 (0: only at the end).
         periodic_eval_episodes: episodes per periodic evaluation, int >= 1.
         checkpoint_every: PPO steps between checkpoint bundles, int >= 0 (0: only at the end).
@@ -163,11 +169,11 @@ class TrainConfig:
     bc_epochs: int = 20
     bc_shift: int = 0
     bc_lr: float = 1e-3
-    dagger_rounds: int = 3
+    dagger_rounds: int = 4
     dagger_episodes: int = 12
     dagger_beta: float = 0.5
-    dagger_beta_decay: float = 0.5
-    dagger_epochs: int = 8
+    dagger_beta_decay: float = 1.0
+    dagger_epochs: int = 4
     dagger_noise: float = 0.0
     privileged: bool = False
     policy_velocities: bool | None = None
@@ -175,7 +181,8 @@ class TrainConfig:
     critic_warmup_epochs: int = 3
     eval_episodes: int = 50
     bc_eval_episodes: int = 50
-    executor: str = "first"
+    executor: str = "ensemble"
+    dagger_executor: str = "first"
     eval_every: int = 4096
     periodic_eval_episodes: int = 4
     checkpoint_every: int = 4096
@@ -331,7 +338,7 @@ def config_from_dict(data: dict, source: str | None = None) -> TrainConfig:
                     f"{_where(source, key)} = {value!r} must be a folder path (or left out)"
                 )
             out[key] = value
-        elif key == "executor":
+        elif key in ("executor", "dagger_executor"):
             from evovla_sb3.evaluation.executors import EXECUTORS
 
             if value not in EXECUTORS:

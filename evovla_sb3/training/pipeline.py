@@ -161,16 +161,29 @@ def prepare(
 ) -> Prepared:
     """Demos, dictionary, evaluator and HR stage map for ``config``, from the cache or made
     (demos and near misses rendered with ``scene_edits``)."""
+    from evovla_sb3.fileio import file_lock
+
+    folder = cache / config.task
+    key = _demo_key(config, scene_edits)
+    # concurrent runs sharing one cache prepare one key at a time: the
+    # second waits, then reuses the demos, dictionary, stage map and evaluator the first made
+    with file_lock(folder / f"{key}.lock"):
+        return _prepare(config, folder, key, console, phases, scene_edits)
+
+
+def _prepare(
+    config: TrainConfig, folder: Path, key: str, console: Console, phases: dict, scene_edits
+) -> Prepared:
+    """:func:`prepare` once it holds the key's lock."""
     from evovla_sb3.data.collect import collect_demos
     from evovla_sb3.data.demos import load_demos, read_manifest
+    from evovla_sb3.fileio import atomic_write_text
     from evovla_sb3.rewards.calibration import CalibrationConfig, calibrate
     from evovla_sb3.rewards.compact import CompactEvaluator, dictionary_fingerprint
     from evovla_sb3.stages.dictionary import load_dictionary
+    from evovla_sb3.stages.offline import discovery_fingerprint
     from evovla_sb3.stages.pipeline import discover_folder, recall_folder
 
-    folder = cache / config.task
-    folder.mkdir(parents=True, exist_ok=True)
-    key = _demo_key(config, scene_edits)
     t0 = time.perf_counter()
     if config.demos_dir is not None:
         demos_dir = Path(config.demos_dir)
@@ -189,13 +202,15 @@ def prepare(
     phases["prepare_demos"] += time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    dict_file = folder / f"{key}.dictionary.json"
+    # the discovery's own version too: changed event detection or wording rediscovers
+    dict_key = f"{key}.discovery{discovery_fingerprint()}"
+    dict_file = folder / f"{dict_key}.dictionary.json"
     if dict_file.is_file():
         dictionary = load_dictionary(dict_file)
     else:
         dictionary = discover_folder(config.task, demos_dir)
         dictionary.save(dict_file)
-    map_file = folder / f"{key}.stage_map.json"
+    map_file = folder / f"{dict_key}.stage_map.json"
     if map_file.is_file():
         saved = json.loads(map_file.read_text())
         stage_map, source = saved["stage_map"], saved["source"]
@@ -205,7 +220,7 @@ def prepare(
             stage_map, source = {str(k): v for k, v in result.stage_map.items()}, "iou"
         except EvoVLAError:
             stage_map, source = None, "identity (no ground truth in the demos folder)"
-        map_file.write_text(json.dumps({"stage_map": stage_map, "source": source}) + "\n")
+        atomic_write_text(map_file, json.dumps({"stage_map": stage_map, "source": source}) + "\n")
     phases["prepare_dictionary"] += time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -389,6 +404,19 @@ def _build_model(config: TrainConfig, venv, out: Path):
     return PPO(EvoVLAPolicy, venv, **kwargs)
 
 
+def _act_through_executor(run: _Run) -> None:
+    """PPO's rollouts execute the chunk as the evaluation does: through the temporal ensemble
+    when ``executor = "ensemble"`` (:class:`~evovla_sb3.wrappers.VecTemporalEnsemble`).
+
+    Only PPO acts through the wrapper: DAgger's rollouts (which mix in the expert's actions)
+    and the critic warm-up run before it is put on, on the plain training envs."""
+    if run.config.executor == "ensemble":
+        from evovla_sb3.wrappers import VecTemporalEnsemble
+
+        run.venv = VecTemporalEnsemble(run.venv, run.model.policy)
+        run.model.set_env(run.venv)
+
+
 def run_training(
     config: TrainConfig,
     out: str | Path,
@@ -455,6 +483,7 @@ def run_training(
     try:
         if bundle is not None:
             run.model = bundle.load_model(env=run.venv, device=config.device)
+            _act_through_executor(run)
             run.model.tensorboard_log = str(out / "tb")
             restore_shaping(shaping_of(run.venv), bundle.shaping_state(), episodes=True)
             restore_rng(bundle.rng_state())
@@ -470,6 +499,7 @@ def run_training(
             if config.baseline != "ppo" and config.bc_epochs > 0:
                 warm_start(run, console)
             phases["bc"] += time.perf_counter() - t0
+            _act_through_executor(run)  # after DAgger, which acts on the plain envs
             t0 = time.perf_counter()
             warm = config.baseline != "ppo" and config.bc_epochs > 0
             label = "BC only" if warm else "initial"

@@ -21,6 +21,7 @@ import math
 from pathlib import Path
 
 from evovla_sb3.evaluation.checkpoint import wilson
+from evovla_sb3.fileio import atomic_write_text
 
 __all__ = ["build_report", "new_history", "sample_efficiency", "write_figures", "write_report"]
 
@@ -176,11 +177,8 @@ def write_figures(report: dict, out: str | Path) -> list[Path]:
 
 def write_report(report: dict, out: str | Path) -> Path:
     """Write ``out/report.json`` atomically (temp file, then rename)."""
-    path = Path(out) / "report.json"
-    tmp = path.with_name("report.json.tmp")
-    tmp.write_text(json.dumps(report, indent=1, default=_json_default) + "\n")
-    tmp.replace(path)
-    return path
+    text = json.dumps(report, indent=1, default=_json_default) + "\n"
+    return atomic_write_text(Path(out) / "report.json", text)
 
 
 def _json_default(value):

@@ -128,8 +128,7 @@ def _dagger(run, data, progress) -> tuple[object, list[dict]]:
     summaries, parts = [], [data]
     offset = int(data.demo_index.max()) + 1 if len(data) else 0
 
-    # the rollouts visit the states of the executor the final evaluation uses
-    policy_fn = make_executor(config.executor, model)
+    policy_fn = make_executor(config.dagger_executor, model)
 
     for r in range(1, config.dagger_rounds + 1):
         beta = beta_schedule(config.dagger_beta, config.dagger_beta_decay, r)

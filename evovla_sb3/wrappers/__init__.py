@@ -1,5 +1,6 @@
 """Gymnasium and VecEnv wrappers that apply the EvoVLA reward terms of :mod:`evovla_sb3.rewards`."""
 
+from evovla_sb3.wrappers.chunk import VecTemporalEnsemble
 from evovla_sb3.wrappers.monitor import HallucinationMonitor
 from evovla_sb3.wrappers.providers import (
     DiscoversePoseProvider,
@@ -12,6 +13,7 @@ from evovla_sb3.wrappers.providers import (
     RenderImageProvider,
 )
 from evovla_sb3.wrappers.shaping import (
+    CappedExploration,
     IntrinsicReward,
     MemoryGatedProgress,
     PoseCuriosity,
@@ -21,6 +23,7 @@ from evovla_sb3.wrappers.stack import shape_env
 from evovla_sb3.wrappers.vec import VecEvoVLAReward
 
 __all__ = [
+    "CappedExploration",
     "DiscoversePoseProvider",
     "HallucinationMonitor",
     "ImageProvider",
@@ -35,5 +38,6 @@ __all__ = [
     "RenderImageProvider",
     "StageAlignedReward",
     "VecEvoVLAReward",
+    "VecTemporalEnsemble",
     "shape_env",
 ]

@@ -5,6 +5,7 @@ Stack them innermost first (:func:`evovla_sb3.wrappers.stack.shape_env` does it)
     env = StageAlignedReward(env, scorer, dictionary)   # r_stage, obs "stage", "instruction"
     env = PoseCuriosity(env, pose_provider)             # r_cur, r_base
     env = MemoryGatedProgress(env)                      # r_prog = p * r_base, obs "memory"
+    env = CappedExploration(env, budget=0.5)            # r_budget (optional)
     env = IntrinsicReward(env, rho=0.6)                 # reward = r_e + rho * intrinsic
 
 Inner wrappers leave the reward untouched and report their term in ``info["reward_<term>"]``;
@@ -23,6 +24,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from evovla_sb3.rewards.budget import ExplorationBudget
 from evovla_sb3.rewards.memory import MemoryConfig
 from evovla_sb3.rewards.poe import POEConfig
 from evovla_sb3.rewards.sar import SARConfig
@@ -41,7 +43,13 @@ from evovla_sb3.wrappers.providers import (
     default_pose_provider,
 )
 
-__all__ = ["IntrinsicReward", "MemoryGatedProgress", "PoseCuriosity", "StageAlignedReward"]
+__all__ = [
+    "CappedExploration",
+    "IntrinsicReward",
+    "MemoryGatedProgress",
+    "PoseCuriosity",
+    "StageAlignedReward",
+]
 
 EMBEDDING_KEY = "image_embedding"  # info key passing the scorer's embedding to the memory
 
@@ -271,8 +279,44 @@ class MemoryGatedProgress(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return self._obs(obs, out["context"], out["mask"]), reward, terminated, truncated, info
 
 
+class CappedExploration(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """Exploration budget: ``r_cur + r_prog`` pay at most ``budget`` per stage of an episode.
+
+    Reads ``info["reward_curiosity"]``, ``info["reward_progress"]`` (a missing one counts 0) and
+    ``info["stage_advanced"]`` from the wrappers below; adds ``info["reward_budget"]`` (<= 0, the
+    excess taken back; :mod:`evovla_sb3.rewards.budget`).
+
+    Args:
+        env: a shaped env (a :class:`StageAlignedReward` below it).
+        budget: most exploration reward paid per stage, finite >= 0.
+
+    Example:
+        >>> env = IntrinsicReward(CappedExploration(PoseCuriosity(StageAlignedReward(
+        ...     base_env, scorer, d)), budget=0.5))
+        >>> _, reward, *_, info = env.step(action)
+        >>> info["reward_budget"] <= 0
+        True
+    """
+
+    def __init__(self, env: gym.Env, budget: float) -> None:
+        gym.utils.RecordConstructorArgs.__init__(self, budget=budget)
+        gym.Wrapper.__init__(self, env)
+        self.budget = ExplorationBudget(1, budget)
+
+    def reset(self, **kwargs):
+        self.budget.reset()
+        return self.env.reset(**kwargs)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        explore = float(info.get("reward_curiosity", 0.0)) + float(info.get("reward_progress", 0.0))
+        advanced = bool(info.get("stage_advanced", False))
+        info["reward_budget"] = float(self.budget.step([explore], [advanced])[0])
+        return obs, reward, terminated, truncated, info
+
+
 class IntrinsicReward(gym.Wrapper, gym.utils.RecordConstructorArgs):
-    """Combines the terms below it: returns ``r_e + rho * (r_stage + r_cur + r_prog)``.
+    """Combines the terms below it: returns ``r_e + rho * (r_stage + r_cur + r_prog + r_budget)``.
 
     Writes every key of :data:`~evovla_sb3.rewards.shaping.TERM_KEYS` into ``info`` (a term whose
     wrapper is absent counts 0), ``reward_extrinsic`` being the reward the inner env returned.
@@ -296,10 +340,10 @@ class IntrinsicReward(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
-        terms = [
-            float(info.get(k, 0.0)) for k in ("reward_stage", "reward_curiosity", "reward_progress")
-        ]
-        shaped, intrinsic = combine(float(reward), *terms, self.rho)
+        keys = ("reward_stage", "reward_curiosity", "reward_progress", "reward_budget")
+        terms = [float(info.get(k, 0.0)) for k in keys]
+        r_stage, r_cur, r_prog, r_budget = terms
+        shaped, intrinsic = combine(float(reward), r_stage, r_cur, r_prog, self.rho, r_budget)
         for key in TERM_KEYS:
             info.setdefault(key, 0.0)
         info["reward_extrinsic"] = float(reward)

@@ -8,6 +8,7 @@ from evovla_sb3.rewards.shaping import ShapingConfig
 from evovla_sb3.wrappers.monitor import HallucinationMonitor
 from evovla_sb3.wrappers.providers import ImageProvider, PoseProvider
 from evovla_sb3.wrappers.shaping import (
+    CappedExploration,
     IntrinsicReward,
     MemoryGatedProgress,
     PoseCuriosity,
@@ -28,7 +29,8 @@ def shape_env(
     monitor: bool = False,
 ) -> gym.Env:
     """Wrap ``env`` in StageAlignedReward -> PoseCuriosity -> MemoryGatedProgress ->
-    IntrinsicReward (-> HallucinationMonitor), leaving out what ``config``'s ablations remove.
+    CappedExploration -> IntrinsicReward (-> HallucinationMonitor), leaving out what ``config``
+    leaves out (its ablations; ``exploration_budget=None`` drops CappedExploration).
 
     Args:
         env: the env to shape.
@@ -54,6 +56,8 @@ def shape_env(
         env = PoseCuriosity(env, pose_provider, cfg.poe, seed=cfg.seed)
     if cfg.memory is not None:
         env = MemoryGatedProgress(env, cfg.memory, seed=cfg.seed)
+    if cfg.exploration_budget is not None:
+        env = CappedExploration(env, cfg.exploration_budget)
     env = IntrinsicReward(env, cfg.rho)
     if monitor:
         env = HallucinationMonitor(env, stage_map, cfg.sar.theta)

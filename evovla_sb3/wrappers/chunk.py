@@ -1,0 +1,81 @@
+"""VecTemporalEnsemble: PPO acts through the temporal ensemble of the policy's action chunks.
+
+PPO samples the first action ``x_t ~ N(mu_t[0], sigma)`` of the newest chunk, exactly as with
+the first-action executor, and stores ``x_t`` and its log-probability. This wrapper executes
+
+    a_t = w_0 x_t + sum_{k >= 1} w_k mu_{t-k}[k]
+
+the ACT ensemble (:class:`~evovla_sb3.evaluation.executors.ChunkEnsemble`) with the newest
+chunk's row 0 replaced by the sample: the older chunks' predictions were made at earlier steps
+and are held here, part of the environment's state as PPO sees it. ``a_t`` is an affine function
+of ``x_t`` with constants fixed at rollout time, so ``log p(a_t) = log p(x_t) - A log w_0``; the
+Jacobian term is the same for the old and the new policy and cancels in PPO's ratio, which is
+therefore the ratio of the first-action Gaussian that SB3 computes (docs/training.md,
+"Executors"). With the Gaussian's mean as ``x_t`` this is :class:`TemporalEnsemble` exactly.
+
+The rows ``mu_t[1..]`` come from one extra ``predict_action_chunk`` pass on the observation the
+action was chosen for (the policy's means, no gradient).
+
+Example::
+
+    model = DualValuePPO(EvoVLAPolicy, venv, ...)
+    model.set_env(VecTemporalEnsemble(venv, model.policy))
+    model.learn(4096)
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
+
+from evovla_sb3.evaluation.executors import ChunkEnsemble, chunk_size_of
+
+__all__ = ["VecTemporalEnsemble"]
+
+
+class VecTemporalEnsemble(VecEnvWrapper):
+    """Execute the temporal ensemble of ``policy``'s chunks, its row 0 the given action.
+
+    Args:
+        venv: the VecEnv PPO trains on (Box actions).
+        policy: an EvoVLAPolicy (anything with ``predict_action_chunk`` and ``chunk_size``).
+        decay: ``m`` of ACT's weights ``exp(-m i)``, >= 0 (0.01 as in ACT and the evaluation).
+        horizon: how many of each chunk's actions take part, 1..C (None: all C).
+    """
+
+    def __init__(self, venv: VecEnv, policy, decay: float = 0.01, horizon: int | None = None):
+        super().__init__(venv)
+        self.policy = policy
+        self._ensemble = ChunkEnsemble(
+            venv.num_envs,
+            chunk_size_of(policy),
+            int(np.prod(venv.action_space.shape)),
+            decay,
+            horizon,
+        )
+        self._obs = None
+        self._low, self._high = venv.action_space.low, venv.action_space.high
+
+    def reset(self):
+        self._obs = self.venv.reset()
+        self._ensemble.episode_done(np.ones(self.num_envs, bool))
+        return self._obs
+
+    def step_async(self, actions: np.ndarray) -> None:
+        if self._obs is None:
+            raise RuntimeError("VecTemporalEnsemble.step_async before reset(): reset the VecEnv")
+        training = self.policy.training
+        self.policy.set_training_mode(False)
+        with th.no_grad():
+            chunk = self.policy.predict_action_chunk(self._obs).cpu().numpy()
+        self.policy.set_training_mode(training)
+        chunk[:, 0] = np.asarray(actions, np.float32).reshape(chunk[:, 0].shape)
+        executed = np.clip(self._ensemble.push(chunk), self._low, self._high)
+        self.venv.step_async(executed)
+
+    def step_wait(self):
+        obs, rewards, dones, infos = self.venv.step_wait()
+        self._ensemble.episode_done(dones)
+        self._obs = obs
+        return obs, rewards, dones, infos
