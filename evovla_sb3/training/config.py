@@ -106,8 +106,9 @@ class TrainConfig:
             (0, the default: none; measured at 4 px on Stack with 20 demos, docs/training.md).
         bc_lr: Adam learning rate of behaviour cloning (and of its DAgger refits), (0, 1).
         dagger_rounds: DAgger rounds after BC, int >= 0 (0: BC on the demos alone; default 4,
-            with the expert in half the steps of every round: the Stack pixel clone went from
-            16% to 72% ensembled, docs/training.md). Each round
+            with the expert in half the steps of every round and 4 epochs per refit: the Stack
+            pixel clone went from 16% to 70% ensembled, 26% to 68% by the first action,
+            docs/training.md). Each round
             rolls the policy out (mixed with the scripted expert), labels every visited state
             with the expert's action (:mod:`evovla_sb3.data.dagger`) and refits BC on the
             demos plus every round so far. Needs the simulator: 0 for runs on a robot.
@@ -115,7 +116,8 @@ class TrainConfig:
         dagger_beta: share of the expert's actions executed in round 1, in [0, 1].
         dagger_beta_decay: factor on that share per later round, in [0, 1] (default 1: the
             same share every round; halving it, 5 rounds collapsed the Stack clone to 0%).
-        dagger_epochs: BC epochs over the aggregate after each round, int >= 1.
+        dagger_epochs: BC epochs over the aggregate after each round, int >= 1 (default 4: with 8
+            the Stack BC phase took 16 min instead of 11, at the same success rate).
         dagger_noise: DART noise std on the executed translation/rotation during DAgger
             rollouts (normalized action units), in [0, 1].
         privileged: the privileged-state diagnostic (and fast research mode): the policy sees
