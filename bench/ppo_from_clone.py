@@ -1,0 +1,82 @@
+"""Why PPO unlearns the clone: short PPO runs from one BC bundle, one setting changed per run.
+
+Each variant is an `evovla train` run of the default config with ``bc_epochs = 0`` and no
+DAgger, started from the bundle's weights (``init_from``), for ``--steps`` PPO steps, then a
+final evaluation on ``--episodes`` held-out seeds (the same seeds for every variant, and the
+same ones as the bundle's own BC-only evaluation). A variant whose SR falls although its
+learning rate is ~0 shows drift that is not the policy's: the observation itself changes (the
+LHM memory tokens come from a model the shaping keeps training online).
+
+    python bench/ppo_from_clone.py --init RUN/final --cache CACHE
+        [--variants default vf_coef0 lr1e-5 lr1e-12] [--json out.json]
+
+(RUN: e.g. runs/bc_levers/stack/evovla_obs_dagger4_beta05_epochs4, the default BC phase.)
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+from evovla_sb3.training.config import config_from_dict  # noqa: E402
+from evovla_sb3.training.pipeline import run_training  # noqa: E402
+
+#: name -> overrides of the default TrainConfig
+VARIANTS = {
+    "default": {},
+    "vf_coef0": {"ppo": {"vf_coef": 0.0}},  # no critic gradient into the shared trunk
+    "lr1e-5": {"ppo": {"learning_rate": 1e-5}},
+    "lr1e-12": {"ppo": {"learning_rate": 1e-12}},  # the policy does not move
+}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--init", type=Path, required=True, help="BC bundle to start from")
+    parser.add_argument("--cache", type=Path, default=None)
+    parser.add_argument("--steps", type=int, default=4096)
+    parser.add_argument("--episodes", type=int, default=10)
+    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    parser.add_argument("--runs", type=Path, default=Path("runs/ppo_from_clone"))
+    parser.add_argument("--json", type=Path, default=None)
+    args = parser.parse_args()
+    base = {
+        "total_steps": args.steps,
+        "bc_epochs": 0,
+        "dagger_rounds": 0,
+        "eval_episodes": args.episodes,
+        "periodic_eval_episodes": args.episodes,
+        "eval_every": 0,
+        "checkpoint_every": 0,
+    }
+    rows = []
+    for name in args.variants:
+        t0 = time.perf_counter()
+        config = config_from_dict({**base, **VARIANTS[name]})
+        report = run_training(config, args.runs / name, cache=args.cache, init_from=args.init)
+        row = {
+            "variant": name,
+            "overrides": VARIANTS[name],
+            "initial_sr": report["learning_curve"][0]["success_rate"],
+            "final_sr": report["final"]["success_rate"],
+            "final_stage_progress": report["final"]["stage_progress"],
+            "final_hr": report["final"]["hr"],
+            "seconds": round(time.perf_counter() - t0, 1),
+        }
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        out = {"init": str(args.init), "steps": args.steps, "episodes": args.episodes}
+        args.json.write_text(json.dumps({**out, "rows": rows}, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()
