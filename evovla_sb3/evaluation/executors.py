@@ -83,13 +83,9 @@ class ChunkEnsemble:
         decay: float = 0.01,
         horizon: int | None = None,
     ):
-        if decay < 0:
-            raise ExecutorError(f"decay={decay} must be >= 0")
-        horizon = chunk_size if horizon is None else int(horizon)
-        if not 1 <= horizon <= chunk_size:
-            raise ExecutorError(f"horizon={horizon} must be in [1, chunk_size={chunk_size}]")
-        self.decay, self.horizon = float(decay), horizon
-        self._buf = np.zeros((n_envs, horizon, horizon, action_dim), np.float32)  # env, age, row
+        self.decay, self.horizon = float(decay), _checked_horizon(decay, horizon, chunk_size)
+        h = self.horizon
+        self._buf = np.zeros((n_envs, h, h, action_dim), np.float32)  # env, age, row
         self._count = np.zeros(n_envs, int)
 
     @property
@@ -141,7 +137,7 @@ class TemporalEnsemble:
 
     def __init__(self, model, decay: float = 0.01, horizon: int | None = None):
         self.chunk_size = chunk_size_of(model.policy)
-        ChunkEnsemble(1, self.chunk_size, 1, decay, horizon)  # validates decay and horizon
+        _checked_horizon(decay, horizon, self.chunk_size)
         self.model, self.decay, self.horizon = model, float(decay), horizon
         low, high = model.action_space.low, model.action_space.high
         self._low, self._high = np.asarray(low), np.asarray(high)
@@ -163,6 +159,16 @@ class TemporalEnsemble:
         with th.no_grad():
             chunk = policy.predict_action_chunk(obs).cpu().numpy()
         return np.clip(self._ensemble.push(chunk), self._low, self._high)
+
+
+def _checked_horizon(decay: float, horizon: int | None, chunk_size: int) -> int:
+    """The ensemble's horizon (None: ``chunk_size``); ExecutorError for a bad decay/horizon."""
+    if decay < 0:
+        raise ExecutorError(f"decay={decay} must be >= 0")
+    horizon = chunk_size if horizon is None else int(horizon)
+    if not 1 <= horizon <= chunk_size:
+        raise ExecutorError(f"horizon={horizon} must be in [1, chunk_size={chunk_size}]")
+    return horizon
 
 
 def chunk_size_of(policy) -> int:

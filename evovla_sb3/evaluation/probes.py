@@ -43,7 +43,6 @@ MUST_RANK = (
 )
 GAMMA = 0.995  # DualValuePPO's and the default PPO's discount (TrainConfig.ppo.gamma)
 PROBE_SEED = 20_000  # held out: demos, calibration and evaluation use other seeds
-GRASPED_STAGE = 3  # ground-truth stage index of the first primitive's ``secure``
 
 
 class _Switching:
@@ -54,7 +53,7 @@ class _Switching:
 
     def reset(self, env, seed: int) -> None:
         self._expert.reset(env, seed)
-        self._env, self._t, self._switched = env, 0, False
+        self._t, self._switched = 0, False
         self._threshold = self._switch_at(env.unwrapped)
 
     def observe(self, info: dict) -> None:
@@ -77,6 +76,11 @@ def _open_close(t: int) -> np.ndarray:
     return action
 
 
+def _first_grasp_secured(task) -> int:
+    """Ground-truth index of the first ``<object>/secure`` stage (the first firm grasp)."""
+    return next(i for i, n in enumerate(task.stage_names) if n.endswith("/secure"))
+
+
 def _first_move_done(task) -> int:
     """Ground-truth index of the last stage of the task's first pick-and-place move."""
     names = task.stage_names
@@ -95,7 +99,7 @@ def make_behaviour(name: str):
     if name == "wrong_object":
         return perturbations.WrongObjectPolicy()
     if name == "grasp_drop":
-        return _Switching(lambda task: GRASPED_STAGE, _open_close)
+        return _Switching(_first_grasp_secured, _open_close)
     if name == "partial":
         return _Switching(_first_move_done, _idle)
     raise ValueError(f"unknown behaviour {name!r}; choose from {', '.join(BEHAVIOURS)}")
