@@ -34,6 +34,32 @@ VARIANTS = {
     "vf_coef0": {"ppo": {"vf_coef": 0.0}},  # no critic gradient into the shared trunk
     "lr1e-5": {"ppo": {"learning_rate": 1e-5}},
     "lr1e-12": {"ppo": {"learning_rate": 1e-12}},  # the policy does not move
+    # the fine-tuning levers (docs/training.md, "PPO from the clone"), one at a time on top of
+    # the frozen memory, then together
+    "freeze": {"freeze_memory": True},
+    "freeze_lr1e-12": {"freeze_memory": True, "ppo": {"learning_rate": 1e-12}},
+    "freeze_heads": {"freeze_memory": True, "ppo": {"trainable": "heads"}},
+    "freeze_anchor1": {"freeze_memory": True, "ppo": {"anchor_coef": 1.0}},
+    "freeze_anchor10": {"freeze_memory": True, "ppo": {"anchor_coef": 10.0}},
+    "freeze_anchor1_heads": {
+        "freeze_memory": True,
+        "ppo": {"anchor_coef": 1.0, "trainable": "heads"},
+    },
+    "freeze_lr1e-4_anchor1": {
+        "freeze_memory": True,
+        "ppo": {"learning_rate": 1e-4, "anchor_coef": 1.0},
+    },
+    "freeze_warmup": {"freeze_memory": True, "ppo": {"critic_warmup_steps": 2048}},
+    "freeze_lr1e-4": {"freeze_memory": True, "ppo": {"learning_rate": 1e-4}},
+    "combined": {
+        "freeze_memory": True,
+        "ppo": {
+            "trainable": "heads",
+            "anchor_coef": 1.0,
+            "critic_warmup_steps": 2048,
+            "learning_rate": 1e-4,
+        },
+    },
 }
 
 
@@ -46,7 +72,10 @@ def main() -> None:
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     parser.add_argument("--runs", type=Path, default=Path("runs/ppo_from_clone"))
     parser.add_argument("--json", type=Path, default=None)
+    parser.add_argument("--append", action="store_true", help="add rows to --json's rows")
     args = parser.parse_args()
+    # the measured lever defaults are switched off here, so each variant states what it adds
+    base_ppo = {"anchor_coef": 0.0, "critic_warmup_steps": 0, "trainable": "all"}
     base = {
         "total_steps": args.steps,
         "bc_epochs": 0,
@@ -55,16 +84,20 @@ def main() -> None:
         "periodic_eval_episodes": args.episodes,
         "eval_every": 0,
         "checkpoint_every": 0,
+        "freeze_memory": False,
     }
     rows = []
     for name in args.variants:
         t0 = time.perf_counter()
-        config = config_from_dict({**base, **VARIANTS[name]})
+        overrides = VARIANTS[name]
+        ppo = {**base_ppo, **overrides.get("ppo", {})}
+        config = config_from_dict({**base, **overrides, "ppo": ppo})
         report = run_training(config, args.runs / name, cache=args.cache, init_from=args.init)
         row = {
             "variant": name,
             "overrides": VARIANTS[name],
             "initial_sr": report["learning_curve"][0]["success_rate"],
+            "curve": [(e["step"], e["success_rate"]) for e in report["learning_curve"]],
             "final_sr": report["final"]["success_rate"],
             "final_stage_progress": report["final"]["stage_progress"],
             "final_hr": report["final"]["hr"],
@@ -75,7 +108,12 @@ def main() -> None:
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         out = {"init": str(args.init), "steps": args.steps, "episodes": args.episodes}
-        args.json.write_text(json.dumps({**out, "rows": rows}, indent=1) + "\n")
+        if args.append and args.json.is_file():
+            old = json.loads(args.json.read_text())
+            out = {**old, **out, "rows": old.get("rows", []) + rows}
+        else:
+            out["rows"] = rows
+        args.json.write_text(json.dumps(out, indent=1) + "\n")
 
 
 if __name__ == "__main__":

@@ -7,10 +7,13 @@ models live in the process at once; after one untimed warm-up rollout each, iter
 alternate (one rollout + one update of PPO, then of DualValuePPO, ...) so that load from other
 processes falls on both alike. It prints each iteration's env steps per second (collection +
 update) and the process CPU time per step, the medians and bests, and their ratios Dual / PPO
-(target >= 0.9). On a shared machine wall-clock figures swing with other processes' load; the
-best iteration and the CPU time per step are the steadier estimates of the intrinsic cost.
+(target >= 0.9). With ``--shaped``, DualValuePPO instead trains as ``evovla train`` does: the
+full shaping stack (SAR + POE + LHM, shipped evaluator and dictionary, exploration budget),
+the temporal ensemble executing the chunk and the clone anchor, against SB3 PPO on the plain
+pixel env (target >= 0.6). On a shared machine wall-clock figures swing with other processes'
+load; the best iteration and the CPU time per step are the steadier estimates of the intrinsic cost.
 
-    python bench/ppo_throughput.py --iterations 4
+    python bench/ppo_throughput.py --iterations 4 [--shaped]
 """
 
 from __future__ import annotations
@@ -25,7 +28,9 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import argparse  # noqa: E402
 import json  # noqa: E402
 import statistics  # noqa: E402
+import tempfile  # noqa: E402
 import time  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 import torch as th  # noqa: E402
 from stable_baselines3 import PPO  # noqa: E402
@@ -34,6 +39,36 @@ from stable_baselines3.common.vec_env import DummyVecEnv  # noqa: E402
 from evovla_sb3.algos import DualValuePPO  # noqa: E402
 from evovla_sb3.envs import make_env  # noqa: E402
 from evovla_sb3.policies import EvoVLAPolicy  # noqa: E402
+
+
+def build_shaped(args):
+    """DualValuePPO as ``evovla train`` runs it: the full shaping (shipped evaluator and
+    dictionary), the temporal ensemble executing the chunk, the clone anchor, the defaults."""
+    from evovla_sb3.data.stats import load_task_stats
+    from evovla_sb3.rewards.compact import load_default_evaluator
+    from evovla_sb3.stages.pipeline import load_shipped_dictionary
+    from evovla_sb3.training.config import config_from_dict
+    from evovla_sb3.training.envs import make_venv, shaping_config_for
+    from evovla_sb3.training.pipeline import _build_model
+    from evovla_sb3.wrappers import VecTemporalEnsemble
+
+    ppo = {"n_steps": args.n_steps, "batch_size": args.batch_size, "n_epochs": args.n_epochs}
+    config = config_from_dict({"task": args.task, "n_envs": args.n_envs, "device": args.device,
+                               "image_size": args.image_size, "ppo": ppo})  # fmt: skip
+    venv = make_venv(
+        args.task,
+        args.n_envs,
+        args.image_size,
+        load_task_stats(args.task),
+        shaping_config_for(config),
+        load_default_evaluator(args.task),
+        load_shipped_dictionary(args.task),
+    )
+    model = _build_model(config, venv, Path(tempfile.mkdtemp(prefix="ppo_throughput-")))
+    model.tensorboard_log = None  # as the PPO beside it: no event files
+    model.set_anchor()
+    model.set_env(VecTemporalEnsemble(venv, model.policy))
+    return model
 
 
 def build(cls, args):
@@ -68,11 +103,17 @@ def main() -> None:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--json", action="store_true", help="print one JSON line last")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
+    parser.add_argument("--shaped", action="store_true",
+                        help="DualValuePPO on the full training stack of `evovla train` (target "
+                             ">= 0.6x of SB3 PPO on the plain pixel env)")  # fmt: skip
     args = parser.parse_args()
     if args.threads > 0:
         th.set_num_threads(args.threads)
 
-    models = {"PPO": build(PPO, args), "DualValuePPO": build(DualValuePPO, args)}
+    if args.shaped:
+        models = {"PPO": build(PPO, args), "DualValuePPO": build_shaped(args)}
+    else:
+        models = {"PPO": build(PPO, args), "DualValuePPO": build(DualValuePPO, args)}
     per_rollout = args.n_steps * args.n_envs
     for model in models.values():  # warm-up: allocations, first renders, optimizer state
         model.learn(per_rollout)
@@ -108,8 +149,10 @@ def main() -> None:
     )
     print(f"median PPO {median['PPO']:.1f} steps/s, DualValuePPO {median['DualValuePPO']:.1f}")
     print(f"best PPO {best['PPO']:.1f} steps/s, DualValuePPO {best['DualValuePPO']:.1f}")
-    print(f"ratio DualValuePPO / PPO: {ratio:.3f} of medians, {ratio_best:.3f} of bests "
-          "(target >= 0.9)")  # fmt: skip
+    target = 0.6 if args.shaped else 0.9
+    what = "DualValuePPO with the full shaping" if args.shaped else "DualValuePPO"
+    print(f"ratio {what} / PPO: {ratio:.3f} of medians, {ratio_best:.3f} of bests "
+          f"(target >= {target})")  # fmt: skip
     print(f"median CPU ms/step PPO {cpu['PPO']:.2f}, DualValuePPO {cpu['DualValuePPO']:.2f}: "
           f"throughput ratio by CPU time {ratio_cpu:.3f}")  # fmt: skip
     if args.json:

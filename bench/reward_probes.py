@@ -5,8 +5,8 @@ For every task: each behaviour's discounted return under the single-critic basel
 terms, tracker advances and HR, through fresh reward models and through models warmed on
 expert episodes; then the pairs the reward orders the wrong way.
 
-    python bench/reward_probes.py --tasks stack --episodes 3 [--warm 3] [--ablation no_poe]
-        [--budget 0.5] [--json results/reward_probes/stack.json]
+    python bench/reward_probes.py --tasks stack --episodes 3 [--warm 3] [--paper | --budget B]
+        [--ablation no_poe] [--json out.json]
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ from evovla_sb3.evaluation.probes import (  # noqa: E402
     probe_returns,
     ranking_violations,
 )
+from evovla_sb3.rewards.budget import DEFAULT_BUDGET  # noqa: E402
 from evovla_sb3.rewards.shaping import ABLATIONS, ShapingConfig  # noqa: E402
 
 
@@ -63,16 +64,24 @@ def main() -> None:
     parser.add_argument("--warm", type=int, default=3, help="expert episodes warming the models")
     parser.add_argument("--behaviours", nargs="+", default=list(BEHAVIOURS), choices=BEHAVIOURS)
     parser.add_argument("--ablation", action="append", default=[], choices=ABLATIONS)
-    parser.add_argument("--budget", type=float, default=None, help="exploration budget per stage")
+    parser.add_argument(
+        "--budget",
+        type=float,
+        default=DEFAULT_BUDGET,
+        help="exploration budget per stage (default: the shaping's default)",
+    )
+    parser.add_argument("--paper", action="store_true",
+                        help="the paper's uncapped reward (no exploration budget)")  # fmt: skip
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
     console = Console()
-    config = ShapingConfig.ablation(*args.ablation, exploration_budget=args.budget)
+    budget = None if args.paper else args.budget
+    config = ShapingConfig.ablation(*args.ablation, exploration_budget=budget)
     out = {
         "episodes": args.episodes,
         "warm": args.warm,
         "ablations": args.ablation,
-        "exploration_budget": args.budget,
+        "exploration_budget": budget,
         "tasks": {},
     }
     for task in args.tasks:

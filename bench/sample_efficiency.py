@@ -1,11 +1,13 @@
 """Sample efficiency: plain PPO vs BC + PPO vs full EvoVLA vs EvoVLA without hard negatives.
 
-Not part of CI. Each run is an ``evovla train`` (``evovla_sb3.training.pipeline.run_training``)
-on Stack at 64x64 with the same budget; the table reports per method the final SR and HR (mean
-over seeds), and the environment steps to 50% SR from the periodic evaluations (censored: "not
-reached by N"), and a PNG of the SR learning curves. The issue's full protocol is
-``--steps 200000 --seeds 0 1 2`` (about 2 hours of PPO per run on 2 CPU cores, so days in all:
-a GPU/many-core job); ``--steps 512 --seeds 0 --eval-episodes 2 --periodic-episodes 1
+Not part of CI. A thin front end of ``evovla compare`` (:func:`evovla_sb3.study.run_study`):
+it writes the study spec of its flags to ``OUT/study.spec.json`` and runs it, so the trials are
+pinned to a commit, resumable (run the same command again after a kill) and aggregated into
+``results/sample_efficiency/`` (results.json, results.md: final SR and HR per method with 95%
+intervals over seeds, paired differences against ``bc_ppo``, steps until the SR exceeds the
+BC-only SR by 10 points, learning curves). The issue's full protocol is ``--steps 200000
+--seeds 0 1 2`` (about 2 hours of PPO per run on 2 CPU cores, so days in all: a GPU/many-core
+job, ``--backend ray``); ``--steps 512 --seeds 0 --eval-episodes 2 --periodic-episodes 1
 --bc-epochs 1`` is a smoke run of the script.
 
 ``no_hard_negatives`` trains its own evaluator (``evovla calibrate --no-hard-negatives``)
@@ -16,19 +18,13 @@ through the training cache, so it differs from ``evovla`` in both the evaluator 
 
 from __future__ import annotations
 
-import os
+import argparse
+import json
+import sys
+from pathlib import Path
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-
-import argparse  # noqa: E402
-import json  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-import numpy as np  # noqa: E402
-
-from evovla_sb3.training.config import config_from_dict  # noqa: E402
-from evovla_sb3.training.pipeline import run_training  # noqa: E402
+from evovla_sb3.errors import EvoVLAError
+from evovla_sb3.study import run_study
 
 METHODS = {
     "ppo": {"baseline": "ppo"},
@@ -47,67 +43,42 @@ def main() -> None:
     parser.add_argument("--eval-episodes", type=int, default=50, help="final evaluation")
     parser.add_argument("--periodic-episodes", type=int, default=10)
     parser.add_argument("--bc-epochs", type=int, default=20)
-    parser.add_argument("--out", default="runs/sample_efficiency")
+    parser.add_argument("--out", default="runs/sample_efficiency", help="the study folder")
+    parser.add_argument("--results", default="results/sample_efficiency")
     parser.add_argument("--cache", default=None)
+    parser.add_argument("--backend", default="local", choices=["local", "ray"])
+    parser.add_argument("--allow-dirty", action="store_true")
     args = parser.parse_args()
+    spec = {
+        "name": "sample_efficiency",
+        "tasks": ["stack"],
+        "seeds": args.seeds,
+        "base": {
+            "image_size": 64,
+            "total_steps": args.steps,
+            "eval_every": min(args.eval_every, args.steps),
+            "eval_episodes": args.eval_episodes,
+            "periodic_eval_episodes": args.periodic_episodes,
+            "bc_epochs": args.bc_epochs,
+        },
+        "methods": {m: METHODS[m] for m in args.methods},
+    }
     out = Path(args.out)
-    rows = {}
-    for method in args.methods:
-        runs = []
-        for seed in args.seeds:
-            cfg = config_from_dict(
-                {
-                    "task": "stack",
-                    "image_size": 64,
-                    "total_steps": args.steps,
-                    "seed": seed,
-                    "eval_every": min(args.eval_every, args.steps),
-                    "eval_episodes": args.eval_episodes,
-                    "periodic_eval_episodes": args.periodic_episodes,
-                    "bc_epochs": args.bc_epochs,
-                    **METHODS[method],
-                },
-                source="bench/sample_efficiency.py",
-            )
-            report = run_training(cfg, out / method / f"seed{seed}", cache=args.cache)
-            runs.append(report)
-        sr = [r["final"]["success_rate"] for r in runs]
-        hr = [float("nan") if r["final"].get("hr") is None else r["final"]["hr"] for r in runs]
-        reached = [r["sample_efficiency"] for r in runs]
-        rows[method] = {
-            "sr": sr,
-            "hr": hr,
-            "steps_to_50": reached,
-            "curves": [r["learning_curve"] for r in runs],
-        }
-        hr_mean = float(np.nanmean(hr)) if np.isfinite(hr).any() else float("nan")
-        print(
-            f"{method:26s} SR {np.mean(sr):.3f} HR {hr_mean:.3f} "
-            f"steps to 50% SR: {[s['text'] if not s['reached'] else s['steps'] for s in reached]}",
-            flush=True,
-        )
     out.mkdir(parents=True, exist_ok=True)
-    (out / "sample_efficiency.json").write_text(json.dumps(rows, indent=2, default=str))
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 3.5))
-    for method, row in rows.items():
-        for k, curve in enumerate(row["curves"]):
-            steps = [p["step"] for p in curve]
-            ax.plot(
-                steps,
-                [p["success_rate"] for p in curve],
-                label=method if k == 0 else None,
-                color=f"C{list(rows).index(method)}",
-            )
-    ax.set_xlabel("environment steps")
-    ax.set_ylabel("success rate")
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(out / "sample_efficiency.png", dpi=100)
+    (out / "study.spec.json").write_text(json.dumps(spec, indent=1))
+    try:
+        summary = run_study(
+            out / "study.spec.json",
+            out,
+            args.results,
+            backend=args.backend,
+            cache=args.cache,
+            allow_dirty=args.allow_dirty,
+        )
+    except EvoVLAError as err:
+        sys.exit(f"error: {err}")
+    print(json.dumps({k: v for k, v in summary.items() if k != "results"}))
+    sys.exit(1 if summary["failed"] else 0)
 
 
 if __name__ == "__main__":

@@ -17,11 +17,13 @@ import time
 from pathlib import Path
 
 import pytest
+import torch as th
 from conftest import TINY_TRAIN
 from typer.testing import CliRunner
 
 from evovla_sb3.cli import app
 from evovla_sb3.stages.offline import discovery_fingerprint
+from evovla_sb3.training.bundle import _LHM_EPISODE_BUFFERS as _EPISODE_BUFFERS
 from evovla_sb3.training.bundle import latest_bundle, load_bundle
 
 runner = CliRunner()
@@ -58,6 +60,7 @@ def test_train_writes_report_figures_and_bundles(tiny_run):
     lo, hi = report["final"]["success_rate_ci95"]
     assert 0 <= lo <= report["final"]["success_rate"] <= hi <= 1
     assert report["bc_only"]["episodes"] == 2  # evaluated right after BC, before PPO
+    assert report["final"]["hr_evaluator"] == "shipped"  # one scorer for every method's HR
     assert report["learning_curve"][0]["step"] == 0
     assert [r["step"] for r in report["reward_terms"]] == [32, 64]
     assert {"reward_stage", "reward_curiosity", "reward_intrinsic"} <= set(
@@ -67,7 +70,13 @@ def test_train_writes_report_figures_and_bundles(tiny_run):
     assert report["sample_efficiency"]["steps"] is not None or (
         report["sample_efficiency"]["text"] == f"not reached by {report['steps']}"
     )
-    for name in ("learning_curve.png", "reward_terms.png", "wall_time.png"):
+    # the same terms per tracker stage: every PPO step counted in exactly one stage
+    by_stage = report["reward_terms_by_stage"]
+    assert sum(row["steps"] for row in by_stage.values()) == report["steps"]
+    assert all("reward_stage" in row for row in by_stage.values())
+    assert isinstance(report["reward_warnings"], list)
+    names = ("learning_curve.png", "reward_terms.png", "reward_terms_by_stage.png", "wall_time.png")
+    for name in names:
         assert (out / name).stat().st_size > 1000
     assert any((out / "tb").rglob("events.out.tfevents.*"))
     bundle = load_bundle(out / "final")
@@ -194,3 +203,14 @@ def test_sigkill_mid_training_then_resume_reaches_the_total(tiny_run, tmp_path):
         assert load_bundle(out / "checkpoints" / name).step <= report["steps"]
     assert load_bundle(out / "final").step == report["steps"]
     assert any((out / "tb").rglob("events.out.tfevents.*"))
+    # fine-tuning state across the kill: the anchor is still the clone (not the resumed policy),
+    # and the frozen LHM memory's weights never moved
+    final, first = load_bundle(out / "final"), load_bundle(out / "checkpoints" / names[0])
+    anchor, clone = final.anchor_state(), first.anchor_state()
+    assert anchor is not None and anchor.keys() == clone.keys()
+    assert all(th.equal(anchor[k], clone[k]) for k in anchor)
+    policy = final.load_model().policy.state_dict()
+    assert not all(th.equal(policy[k], anchor[k]) for k in anchor)  # PPO moved the policy
+    lhm_a, lhm_b = (b.shaping_state()["lhm"]["module"] for b in (final, first))
+    weights = [k for k in lhm_a if k.split(".")[-1] not in _EPISODE_BUFFERS]
+    assert weights and all(th.equal(lhm_a[k], lhm_b[k]) for k in weights)

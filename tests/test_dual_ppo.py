@@ -272,3 +272,78 @@ def test_trains_on_the_real_shaping_stack():
             assert buffer.rewards_intrinsic[t, i] == np.float32(info["reward_intrinsic"])
     assert any(info.get("TimeLimit.truncated") for infos in record.steps for info in infos)
     venv.close()
+
+
+# ---------------------------------------------------------------------- fine-tuning levers
+def params_of(module) -> list[th.Tensor]:
+    return [p.detach().clone() for p in module.parameters()]
+
+
+def same(a, b) -> bool:
+    return all(th.equal(x, y) for x, y in zip(a, b, strict=True))
+
+
+def test_the_clone_anchor_holds_the_chunk_near_the_cloned_policy():
+    losses = {}
+    for coef in (1e-9, 100.0):  # 1e-9: an anchor that measures, but does not pull
+        model = model_of(DualValuePPO, venv_of(FakeDictEnv(reward_i=0.5)), n_steps=32,
+                         n_epochs=20, learning_rate=1e-3, anchor_coef=coef)  # fmt: skip
+        model.set_anchor()
+        buffer = collect(model)
+        dim = model.policy.chunk_size * model.action_space.shape[0]
+        assert buffer.anchor.shape == (32, 1, dim)
+        model.train()
+        # the mean over the update of the chunk's distance from the anchor (in anchor stds)
+        losses[coef] = model.logger.name_to_value["train/anchor_loss"]
+    assert 0 < losses[100.0] < 0.3 * losses[1e-9]
+
+
+def test_set_anchor_is_a_no_op_without_the_loss_and_the_anchor_is_not_in_the_zip(tmp_path):
+    model = model_of(DualValuePPO, venv_of(FakeDictEnv()), n_steps=16)
+    model.set_anchor()
+    assert model.anchor_policy is None and collect(model).anchor.shape[-1] == 0
+    model = model_of(DualValuePPO, venv_of(FakeDictEnv()), n_steps=16, anchor_coef=0.5)
+    model.set_anchor()
+    model.save(tmp_path / "m.zip")
+    loaded = DualValuePPO.load(tmp_path / "m.zip", device="cpu")
+    assert loaded.anchor_coef == 0.5 and loaded.anchor_policy is None  # bundles carry it
+
+
+def test_trainable_heads_leaves_the_features_extractor_as_it_was():
+    model = model_of(DualValuePPO, venv_of(FakeDictEnv(reward_i=0.5)), n_steps=16,
+                     learning_rate=3e-3, trainable="heads")  # fmt: skip
+    policy = model.policy
+    extractor, heads = params_of(policy.features_extractor), params_of(policy.action_net)
+    model.learn(32)
+    assert same(extractor, params_of(model.policy.features_extractor))
+    assert not same(heads, params_of(model.policy.action_net))
+    assert all(p.requires_grad for p in model.policy.parameters())  # BC can train it all again
+
+
+def test_during_the_critic_warm_up_only_the_critics_move():
+    model = model_of(DualValuePPO, venv_of(FakeDictEnv(reward_i=0.5)), n_steps=16,
+                     learning_rate=3e-3, critic_warmup_steps=32)  # fmt: skip
+    policy = model.policy
+    actor = params_of(policy.features_extractor) + params_of(policy.action_net)
+    actor += [policy.log_std.detach().clone()]
+    critic = params_of(policy.value_net) + params_of(policy.value_net_intrinsic)
+    model.learn(32)  # two rollouts, both inside the warm-up
+    assert same(actor, params_of(policy.features_extractor) + params_of(policy.action_net)
+                + [policy.log_std.detach()])  # fmt: skip
+    assert not same(critic, params_of(policy.value_net) + params_of(policy.value_net_intrinsic))
+    assert model.logger.name_to_value["train/critic_warmup"] == 1.0
+    model.learn(16, reset_num_timesteps=False)  # past it: the actor learns
+    assert not same(actor[-1:], [policy.log_std.detach()])
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(anchor_coef=-1.0), "anchor_coef"),
+        (dict(critic_warmup_steps=-2), "critic_warmup_steps"),
+        (dict(trainable="backbone"), "choose one of all, heads"),
+    ],
+)
+def test_bad_fine_tuning_settings_are_refused(kwargs, match):
+    with pytest.raises(InvalidConfigError, match=match):
+        model_of(DualValuePPO, venv_of(FakeDictEnv()), **kwargs)

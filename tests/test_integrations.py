@@ -36,7 +36,7 @@ from evovla_sb3.integrations.robosuite_env import (
     xyzw_to_wxyz,
 )
 from evovla_sb3.rewards.pose import GRIPPER_DOWN, quat_mul
-from evovla_sb3.rewards.shaping import TERM_KEYS, ShapingConfig
+from evovla_sb3.rewards.shaping import INTRINSIC_TERMS, TERM_KEYS, ShapingConfig
 from evovla_sb3.stages.qc import check_dictionary
 from evovla_sb3.wrappers import (
     MissingImageError,
@@ -93,7 +93,7 @@ def check_step(env, obs, reward, info, rho=0.6):
     """What every shaped step must give: finite terms, eq. 1, the policy's keys, obs in space."""
     for key in TERM_KEYS:
         assert np.isfinite(info[key]), key
-    intrinsic = info["reward_stage"] + info["reward_curiosity"] + info["reward_progress"]
+    intrinsic = sum(info[k] for k in INTRINSIC_TERMS)  # the budget's share included
     assert info["reward_intrinsic"] == pytest.approx(intrinsic, abs=1e-12)
     assert reward == pytest.approx(info["reward_extrinsic"] + rho * intrinsic, abs=1e-12)
     assert POLICY_KEYS <= set(obs)

@@ -49,7 +49,7 @@ def test_probes_run_the_behaviours_through_the_shaping_stack():
     for r in rows:
         assert math.isfinite(r.return_single) and math.isfinite(r.return_dual)
         assert r.intrinsic == pytest.approx(r.terms["reward_intrinsic"])
-        parts = ("reward_stage", "reward_curiosity", "reward_progress")
+        parts = ("reward_stage", "reward_curiosity", "reward_progress", "reward_budget")
         assert r.intrinsic == pytest.approx(sum(r.terms[k] for k in parts), abs=1e-6)
 
 
@@ -61,11 +61,25 @@ def test_with_the_exploration_budget_the_expert_outranks_every_probe_after_warm_
 
     behaviours = ("expert", "random", "idle", "partial", "hover")
     kwargs = dict(episodes=1, warm_episodes=1, max_episode_steps=250)
-    paper = probe_returns("stack", behaviours, **kwargs)
+    paper = ShapingConfig(exploration_budget=None)  # the paper's uncapped curiosity
+    paper = probe_returns("stack", behaviours, shaping_config=paper, **kwargs)
     assert any(v.startswith("expert") and "<= random" in v for v in ranking_violations(paper))
-    capped = probe_returns(
-        "stack", behaviours, shaping_config=ShapingConfig(exploration_budget=0.5), **kwargs
-    )
+    capped = probe_returns("stack", behaviours, **kwargs)  # the default shaping: budget 0.5
     assert ranking_violations(capped) == [] and ranking_violations(capped, "return_dual") == []
     by = {r.behaviour: r for r in capped}
     assert by["random"].terms["reward_budget"] < -10  # most of its curiosity taken back
+
+
+@pytest.mark.usefixtures("one_torch_thread")
+@pytest.mark.parametrize(
+    "task, steps", [("stack", 200), ("jujube_cup", 250), ("block_bridge", 500)]
+)
+def test_the_default_shaping_ranks_the_expert_first_on_every_task(task, steps):
+    """The probe suite at CI scale (one episode each, fresh models, a short cap; the full
+    scale is ``bench/reward_probes.py``): over the same steps, the expert's discounted return
+    beats doing nothing, random actions and hovering, in both returns."""
+    rows = probe_returns(task, ("expert", "idle", "random", "hover"), episodes=1,
+                         max_episode_steps=steps)  # fmt: skip
+    assert ranking_violations(rows) == [] and ranking_violations(rows, "return_dual") == []
+    by = {r.behaviour: r for r in rows}
+    assert by["expert"].advances > by["hover"].advances > by["idle"].advances == 0

@@ -43,4 +43,5 @@ def test_bad_budgets_are_refused(bad):
 def test_the_budget_round_trips_through_the_config():
     cfg = ShapingConfig(exploration_budget=0.1)
     assert ShapingConfig.from_dict(cfg.to_dict()).exploration_budget == 0.1
-    assert ShapingConfig().exploration_budget is None  # the paper's reward: no cap
+    assert ShapingConfig().exploration_budget == 0.5  # ours; None is the paper's uncapped reward
+    assert ShapingConfig(exploration_budget=None).exploration_budget is None

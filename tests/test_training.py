@@ -26,7 +26,7 @@ from evovla_sb3.training.bundle import (
 )
 from evovla_sb3.training.config import ConfigError, TrainConfig, config_from_dict, load_config
 from evovla_sb3.training.envs import make_venv, shaping_config_for, shaping_of
-from evovla_sb3.training.report import new_history, sample_efficiency
+from evovla_sb3.training.report import new_history, reward_balance_warnings, sample_efficiency
 
 
 @pytest.mark.parametrize(
@@ -77,6 +77,27 @@ def test_wilson_interval_by_hand():
     # p = 0.8, z = 1.96: centre (0.8 + 0.19208) / 1.38416, half 1.96 sqrt(0.016 + 0.0009604)/1.38416
     assert lo == pytest.approx(0.4902, abs=1e-4) and hi == pytest.approx(0.9433, abs=1e-4)
     assert wilson(0, 5)[0] == 0.0 and wilson(5, 5)[1] == 1.0
+
+
+def test_reward_balance_warns_only_while_one_term_dominates_tenfold():
+    def rollout(step, stage, curiosity, budget=0.0, progress=0.001):
+        return dict(step=step, reward_stage=stage, reward_curiosity=curiosity,
+                    reward_budget=budget, reward_progress=progress)  # fmt: skip
+
+    rows = [
+        rollout(512, 0.005, 0.1),  # curiosity 20x the stage reward
+        rollout(1024, 0.005, 0.06),  # 12x
+        rollout(1536, 0.01, 0.09),  # 9x: balanced enough
+        rollout(2048, 0.01, 0.3, budget=-0.28),  # the budget took most of it back: 2x
+        rollout(2560, 0.2, 0.01),  # the stage reward 20x curiosity
+    ]
+    first, second = reward_balance_warnings(rows)
+    assert (first["term"], first["over"], first["from_step"], first["to_step"]) == (
+        "reward_curiosity", "reward_stage", 512, 1024)  # fmt: skip
+    assert first["ratio"] == 12.0 and first["rollouts"] == 2  # the weakest dominance in it
+    assert (second["term"], second["from_step"], second["ratio"]) == ("reward_stage", 2560, 20.0)
+    assert reward_balance_warnings(rows[2:4]) == []
+    assert reward_balance_warnings([{"step": 1, "reward_extrinsic": 1.0}]) == []  # baselines
 
 
 def test_sample_efficiency_is_censored_when_not_reached():
@@ -198,13 +219,14 @@ def test_latest_bundle_skips_incomplete_folders_and_prune_keeps_the_newest(train
     _, _, _, folder = trained
     import shutil
 
-    for step in (16, 48, 64):
+    for step in (0, 16, 48, 64):
         shutil.copytree(folder, tmp_path / f"step_{step:08d}")
     (tmp_path / "step_00000096").mkdir()  # a bundle killed before bundle.json: not complete
     (tmp_path / "step_00000064" / "bundle.json").unlink()
     assert latest_bundle(tmp_path).name == "step_00000048"
     prune_bundles(tmp_path, keep=1)
     assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "step_00000000",  # the clone PPO started from stays
         "step_00000048",
         "step_00000064",
         "step_00000096",

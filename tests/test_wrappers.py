@@ -12,7 +12,7 @@ from tiny_scorer import TinyScorer
 
 from evovla_sb3.envs import make_env
 from evovla_sb3.rewards.sar import StageCountMismatchError, StageTracker
-from evovla_sb3.rewards.shaping import TERM_KEYS, ShapingConfig
+from evovla_sb3.rewards.shaping import INTRINSIC_TERMS, TERM_KEYS, ShapingConfig
 from evovla_sb3.rewards.terms import StageTerm
 from evovla_sb3.stages.dictionary import StageDictionary, Triplet
 from evovla_sb3.stages.pipeline import load_shipped_dictionary
@@ -65,7 +65,7 @@ def test_full_stack_writes_every_key_and_combines_as_eq1(dictionary):
         assert env.observation_space.contains(obs)
         for key in TERM_KEYS:
             assert np.isfinite(info[key]), key
-        intrinsic = info["reward_stage"] + info["reward_curiosity"] + info["reward_progress"]
+        intrinsic = sum(info[k] for k in INTRINSIC_TERMS)  # the budget's share included
         assert info["reward_intrinsic"] == pytest.approx(intrinsic, abs=1e-12)
         assert reward == pytest.approx(info["reward_extrinsic"] + 0.6 * intrinsic, abs=1e-12)
         assert 0.0 <= info["progress_gate"] <= 1.0
@@ -162,10 +162,11 @@ def test_spec_records_the_wrapper_stack(dictionary):
     env = gym.make("EvoVLA/Stack-v0", obs_mode="both", image_size=IMAGE)
     env = shape_env(env, TinyScorer(), dictionary, small_config())
     names = [w.name for w in env.spec.additional_wrappers]
-    assert names[-4:] == [
+    assert names[-5:] == [
         "StageAlignedReward",
         "PoseCuriosity",
         "MemoryGatedProgress",
+        "CappedExploration",  # the default exploration budget
         "IntrinsicReward",
     ]
 

@@ -42,6 +42,9 @@ class DualRolloutBufferSamples(NamedTuple):
     returns: th.Tensor
     old_values_intrinsic: th.Tensor
     returns_intrinsic: th.Tensor
+    #: the clone anchor's flattened action chunk at each observation, ``(batch, D)``; D = 0
+    #: when the algorithm keeps no anchor
+    anchor: th.Tensor
 
 
 def gae(
@@ -78,7 +81,7 @@ def gae(
 class _DualMixin:
     """What both dual buffers add to their SB3 base: storage, GAE per stream, sampling."""
 
-    _extra = ("values_intrinsic", "advantages_intrinsic", "returns_intrinsic")
+    _extra = ("values_intrinsic", "advantages_intrinsic", "returns_intrinsic", "anchor")
 
     def reset(self) -> None:
         shape = (self.buffer_size, self.n_envs)
@@ -87,6 +90,7 @@ class _DualMixin:
         self.returns_intrinsic = np.zeros(shape, dtype=np.float32)
         self.advantages_extrinsic = np.zeros(shape, dtype=np.float32)
         self.advantages_intrinsic = np.zeros(shape, dtype=np.float32)
+        self.anchor = np.zeros((*shape, 0), dtype=np.float32)  # sized by the first add
         super().reset()
 
     def add(  # type: ignore[override]
@@ -99,10 +103,12 @@ class _DualMixin:
         log_prob: th.Tensor,
         reward_intrinsic: np.ndarray | None = None,
         value_intrinsic: th.Tensor | None = None,
+        anchor: th.Tensor | None = None,
     ) -> None:
         """SB3's ``add`` (``reward`` is r_e, ``value`` V_e) plus this step's r_i and V_i.
 
-        ``reward_intrinsic`` / ``value_intrinsic`` default to zeros (plain PPO data).
+        ``reward_intrinsic`` / ``value_intrinsic`` default to zeros (plain PPO data);
+        ``anchor`` ``(n_envs, ...)`` is the clone anchor's action chunk, stored flattened.
         """
         pos = self.pos  # super().add advances it
         super().add(obs, action, reward, episode_start, value, log_prob)
@@ -110,6 +116,11 @@ class _DualMixin:
             self.rewards_intrinsic[pos] = np.asarray(reward_intrinsic)
         if value_intrinsic is not None:
             self.values_intrinsic[pos] = value_intrinsic.clone().cpu().numpy().flatten()
+        if anchor is not None:
+            row = anchor.detach().cpu().numpy().reshape(self.n_envs, -1)
+            if self.anchor.shape[-1] != row.shape[-1]:
+                self.anchor = np.zeros((self.buffer_size, self.n_envs, row.shape[-1]), np.float32)
+            self.anchor[pos] = row
 
     def compute_returns_and_advantage(  # type: ignore[override]
         self,
@@ -165,6 +176,7 @@ class _DualMixin:
             *base,
             old_values_intrinsic=self.to_torch(self.values_intrinsic[batch_inds].flatten()),
             returns_intrinsic=self.to_torch(self.returns_intrinsic[batch_inds].flatten()),
+            anchor=self.to_torch(self.anchor[batch_inds]),
         )
 
 

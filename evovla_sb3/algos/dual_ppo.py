@@ -7,7 +7,19 @@ of the *unweighted* ``r_i``; the policy follows ``A = (1 - rho) A_e + rho A_i`` 
 "Training Objective"), normalized per minibatch after combining, as SB3 normalizes. rho is
 applied once, there: the combined reward the wrapper returns (``r_e + rho r_i``) is not used.
 
-Loss: clipped surrogate + ``vf_coef * L(V_e) + vf_coef_intrinsic * L(V_i)`` - ``ent_coef * H``.
+Loss: clipped surrogate + ``vf_coef * L(V_e) + vf_coef_intrinsic * L(V_i)`` - ``ent_coef * H``,
+plus, for fine-tuning a cloned policy (docs/training.md, "PPO from the clone"), ``anchor_coef``
+times the clone anchor: after :meth:`DualValuePPO.set_anchor`, a frozen copy of the policy
+predicts its action chunk at every rollout observation, and the loss adds
+
+    0.5 * mean_over_chunk_rows( sum_over_dims( ((chunk - chunk_anchor) / sigma_anchor)^2 ) )
+
+which for the first row is KL(anchor || policy) at equal stds; the later rows (which the temporal
+ensemble executes) are held the same way, as PPO's surrogate never trains them. Two more levers
+choose which parameters move: ``trainable`` (``"all"``, or ``"heads"``: the image encoders and the
+fused trunk stay as BC left them, only the actor/critic MLPs, heads and log-std train) and
+``critic_warmup_steps`` (until then only the critics learn, so the first policy updates do not
+follow the advantages of an untrained critic).
 Truncated episodes (``TimeLimit.truncated``) bootstrap both streams from their own critic at
 ``infos[i]["terminal_observation"]``, as SB3 does for its one. With rho = 0 and no intrinsic
 reward, the advantages and returns are SB3 PPO's exactly.
@@ -21,6 +33,7 @@ Example::
 
 from __future__ import annotations
 
+import copy
 import math
 import numbers
 from typing import Any, ClassVar
@@ -42,7 +55,12 @@ from evovla_sb3.errors import EvoVLAError, InvalidConfigError
 from evovla_sb3.policies import DUAL_METHODS, EvoVLAPolicy
 from evovla_sb3.rewards.shaping import TERM_KEYS
 
+#: which policy parameters PPO's updates move (``trainable``): everything, or the MLPs and heads
+#: on top of the features extractor (image encoders, FiLM and fused trunk frozen)
+TRAINABLE = ("all", "heads")
+
 __all__ = [
+    "TRAINABLE",
     "DualValuePPO",
     "NotDualPolicyError",
     "RewardNormalizationError",
@@ -86,6 +104,12 @@ class DualValuePPO(PPO):
             vf_coef, max_grad_norm: as SB3 PPO, with the paper's defaults (lr 3e-4, batch 256,
             gamma 0.995, lambda 0.95, clip 0.2, entropy 0.01, max grad norm 0.5); ``n_steps``
             (2048) and ``n_epochs`` (10) keep SB3's.
+        anchor_coef: weight of the clone anchor loss (module doc), finite >= 0 (0: none, SB3's
+            loss); it acts once :meth:`set_anchor` has frozen the policy to anchor to.
+        critic_warmup_steps: environment steps (all envs) during which only the critics learn,
+            int >= 0 (0: from the first update, SB3's behaviour).
+        trainable: ``"all"`` (SB3's behaviour) or ``"heads"``: which policy parameters the
+            updates move (:data:`TRAINABLE`).
         **kwargs: every other SB3 PPO argument (``seed``, ``device``, ``policy_kwargs``, ...).
             Everything after ``env`` is keyword-only (``rho`` sits where PPO has the learning
             rate, so positional calls would silently mean something else).
@@ -114,8 +138,29 @@ class DualValuePPO(PPO):
         ent_coef: float = 0.01,
         vf_coef: float = 0.5,
         max_grad_norm: float = 0.5,
+        anchor_coef: float = 0.0,
+        critic_warmup_steps: int = 0,
+        trainable: str = "all",
         **kwargs: Any,
     ) -> None:
+        if not isinstance(anchor_coef, numbers.Real) or not 0 <= anchor_coef < math.inf:
+            raise InvalidConfigError(f"anchor_coef={anchor_coef!r}: must be finite >= 0")
+        if (
+            isinstance(critic_warmup_steps, bool)
+            or not isinstance(critic_warmup_steps, numbers.Integral)
+            or critic_warmup_steps < 0
+        ):
+            raise InvalidConfigError(
+                f"critic_warmup_steps={critic_warmup_steps!r}: must be an int >= 0"
+            )
+        if trainable not in TRAINABLE:
+            raise InvalidConfigError(
+                f"trainable={trainable!r}: choose one of {', '.join(TRAINABLE)}"
+            )
+        self.anchor_coef = float(anchor_coef)
+        self.critic_warmup_steps = int(critic_warmup_steps)
+        self.trainable = trainable
+        self.anchor_policy = None
         if isinstance(rho, bool) or not isinstance(rho, numbers.Real) or not 0 <= rho <= 1:
             raise InvalidConfigError(f"DualValuePPO rho={rho!r}: must be in [0, 1] (paper: 0.6)")
         coef = vf_coef if vf_coef_intrinsic is None else vf_coef_intrinsic
@@ -160,6 +205,45 @@ class DualValuePPO(PPO):
             )
         super()._setup_model()
 
+    def _excluded_save_params(self) -> list[str]:
+        # the anchor is a second policy: bundles store its weights apart (tensors only)
+        return [*super()._excluded_save_params(), "anchor_policy"]
+
+    def set_anchor(self, state_dict: dict | None = None) -> None:
+        """Freeze a copy of the policy (or of ``state_dict``, e.g. a resumed run's saved anchor)
+        as the clone anchor of the ``anchor_coef`` loss; a no-op when ``anchor_coef`` is 0."""
+        if self.anchor_coef == 0:
+            return
+        if not callable(getattr(self.policy, "predict_action_chunk", None)):
+            raise NotDualPolicyError(
+                f"anchor_coef={self.anchor_coef}: the anchor holds the action chunk, which "
+                f"{type(self.policy).__name__} lacks (predict_action_chunk); use EvoVLAPolicy "
+                "or anchor_coef=0"
+            )
+        anchor = copy.deepcopy(self.policy)
+        if state_dict is not None:
+            anchor.load_state_dict(state_dict)
+        anchor.set_training_mode(False)
+        for param in anchor.parameters():
+            param.requires_grad_(False)
+        self.anchor_policy = anchor
+
+    def _trainable_parameters(self, scope: str) -> list[th.nn.Parameter]:
+        """The policy parameters an update in ``scope`` moves ("all", "heads" or "critic")."""
+        policy = self.policy
+        if scope == "all":
+            return list(policy.parameters())
+        modules = [policy.mlp_extractor.value_net, policy.value_net, policy.value_net_intrinsic]
+        if not policy.share_features_extractor:  # the critic's own encoder is the critic's
+            modules.append(policy.vf_features_extractor)
+        if scope == "heads":
+            modules += [policy.mlp_extractor.policy_net, policy.action_net]
+            modules += list(getattr(policy, "chunk_heads", []))
+        params = [p for m in modules for p in m.parameters()]
+        if scope == "heads" and isinstance(getattr(policy, "log_std", None), th.nn.Parameter):
+            params.append(policy.log_std)
+        return params
+
     def set_env(self, env, force_reset: bool = True) -> None:
         check_no_reward_normalization(env)  # before SB3 replaces self.env with it
         super().set_env(env, force_reset)
@@ -189,6 +273,9 @@ class DualValuePPO(PPO):
             with th.no_grad():
                 obs_tensor = obs_as_tensor(self._last_obs, self.device)
                 actions, values, values_i, log_probs = self.policy.forward_dual(obs_tensor)
+                anchor = None
+                if self.anchor_policy is not None:
+                    anchor = self.anchor_policy.predict_action_chunk(obs_tensor)
             actions = actions.cpu().numpy()
             clipped_actions = actions
             if isinstance(self.action_space, spaces.Box):
@@ -232,6 +319,7 @@ class DualValuePPO(PPO):
                 log_probs,
                 reward_intrinsic=rewards_i,
                 value_intrinsic=values_i,
+                anchor=anchor,
             )
             self._last_obs = new_obs
             self._last_episode_starts = dones
@@ -269,7 +357,22 @@ class DualValuePPO(PPO):
 
     # ------------------------------------------------------------------ training
     def train(self) -> None:
-        """PPO's update with both value losses (SB3's ``train`` otherwise line for line)."""
+        """PPO's update with both value losses (SB3's ``train`` otherwise line for line), the
+        clone anchor, and only the ``trainable`` parameters moving (only the critics' during
+        the critic warm-up)."""
+        warming = self.num_timesteps <= self.critic_warmup_steps
+        scope = "critic" if warming else self.trainable
+        moving = {id(p) for p in self._trainable_parameters(scope)}
+        frozen = [p for p in self.policy.parameters() if id(p) not in moving and p.requires_grad]
+        for param in frozen:
+            param.requires_grad_(False)
+        try:
+            self._train(warming)
+        finally:
+            for param in frozen:
+                param.requires_grad_(True)
+
+    def _train(self, warming: bool) -> None:
         self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
         clip_range = self.clip_range(self._current_progress_remaining)
@@ -277,7 +380,10 @@ class DualValuePPO(PPO):
         if self.clip_range_vf is not None:
             clip_range_vf = self.clip_range_vf(self._current_progress_remaining)
         entropy_losses, pg_losses, clip_fractions = [], [], []
-        value_losses, value_losses_i = [], []
+        value_losses, value_losses_i, anchor_losses = [], [], []
+        anchored = self.anchor_policy is not None and self.anchor_coef > 0
+        if anchored:
+            anchor_std = th.exp(self.anchor_policy.log_std.detach())
         approx_kl_divs = []
         continue_training = True
         for epoch in range(self.n_epochs):
@@ -286,9 +392,10 @@ class DualValuePPO(PPO):
                 actions = rollout_data.actions
                 if isinstance(self.action_space, spaces.Discrete):
                     actions = rollout_data.actions.long().flatten()
-                values, values_i, log_prob, entropy = self.policy.evaluate_actions_dual(
-                    rollout_data.observations, actions
+                evaluated = self.policy.evaluate_actions_dual(
+                    rollout_data.observations, actions, **({"chunk": True} if anchored else {})
                 )
+                values, values_i, log_prob, entropy = evaluated[:4]
                 values, values_i = values.flatten(), values_i.flatten()
                 # the combined advantage, normalized per minibatch after combining
                 advantages = rollout_data.advantages
@@ -314,12 +421,15 @@ class DualValuePPO(PPO):
                 value_losses_i.append(value_loss_i.item())
                 entropy_loss = -th.mean(-log_prob) if entropy is None else -th.mean(entropy)
                 entropy_losses.append(entropy_loss.item())
-                loss = (
-                    policy_loss
-                    + self.ent_coef * entropy_loss
-                    + self.vf_coef * value_loss
-                    + self.vf_coef_intrinsic * value_loss_i
-                )
+                loss = self.vf_coef * value_loss + self.vf_coef_intrinsic * value_loss_i
+                if not warming:
+                    loss = loss + policy_loss + self.ent_coef * entropy_loss
+                if anchored and not warming:
+                    chunk = evaluated[4]
+                    target = rollout_data.anchor.reshape(chunk.shape)
+                    anchor_loss = 0.5 * (((chunk - target) / anchor_std) ** 2).sum(-1).mean()
+                    anchor_losses.append(anchor_loss.item())
+                    loss = loss + self.anchor_coef * anchor_loss
 
                 with th.no_grad():
                     log_ratio = log_prob - rollout_data.old_log_prob
@@ -333,7 +443,9 @@ class DualValuePPO(PPO):
 
                 self.policy.optimizer.zero_grad()
                 loss.backward()
-                th.nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
+                th.nn.utils.clip_grad_norm_(
+                    [p for p in self.policy.parameters() if p.requires_grad], self.max_grad_norm
+                )
                 self.policy.optimizer.step()
             self._n_updates += 1
             if not continue_training:
@@ -359,6 +471,9 @@ class DualValuePPO(PPO):
             ),
         )
         record("train/rho", self.rho)
+        record("train/critic_warmup", float(warming))
+        if anchor_losses:
+            record("train/anchor_loss", np.mean(anchor_losses))
         if hasattr(self.policy, "log_std"):
             record("train/std", th.exp(self.policy.log_std).mean().item())
         record("train/n_updates", self._n_updates, exclude="tensorboard")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import typer
 
 from evovla_sb3 import __version__
-from evovla_sb3.cli import calibrate, demos, deploy, evaluate, stages, train
+from evovla_sb3.cli import calibrate, compare, demos, deploy, evaluate, stages, train
 
 app = typer.Typer(
     name="evovla",
@@ -20,6 +20,7 @@ app.add_typer(demos.app, name="demos")
 app.command("calibrate")(calibrate.calibrate_command)
 app.command("train")(train.train_command)
 app.command("deploy")(deploy.deploy_command)
+app.command("compare")(compare.compare_command)
 
 
 def _version(value: bool) -> None:

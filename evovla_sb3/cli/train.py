@@ -124,6 +124,8 @@ def train_command(
         console.print(f"error: {err}", markup=False, highlight=False, soft_wrap=True)
         raise typer.Exit(1) from err
     console.print(_table(report))
+    for warning in report.get("reward_warnings", []):  # a term that dominates by accident
+        console.print(f"warning: {warning['text']}", markup=False, highlight=False)
     console.print(f"report: {out / 'report.json'}; bundle: {report['final_bundle']}")
     if json_out:
         keys = ("task", "baseline", "steps", "final", "bc_only", "sample_efficiency")

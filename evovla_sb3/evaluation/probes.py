@@ -11,10 +11,11 @@ teaches the task must give: the expert above every failure mode, and an honest p
 above doing nothing.
 
 Behaviours (``BEHAVIOURS``): ``expert``; ``idle`` (hold still, fingers open); ``random``
-(uniform actions); ``hover`` (the expert, stopping 2.5-5 cm above a grasp for good);
-``wrong_object`` (grasps and lifts another object instead); ``grasp_drop`` (the expert until
-its first grasp is secure, then opening and closing the fingers in place for the rest of the
-episode); ``partial`` (the expert until its first pick-and-place move is done, then idle).
+(uniform actions); ``hover`` (the expert, stopping 2.5-5 cm above its first grasp for good);
+``wrong_object`` (grasps and lifts another object instead, at the first move);
+``grasp_drop`` (the expert until its first grasp is secure, then opening and closing the
+fingers in place for the rest of the episode); ``partial`` (the expert until its first
+pick-and-place move is done, then idle).
 
 Ground truth is read here (``partial`` and ``grasp_drop`` switch on ``info["stage_gt"]``): this
 is evaluation code.
@@ -95,9 +96,10 @@ def make_behaviour(name: str):
     if name in ("expert", "idle", "random"):
         return make_policy(name)
     if name == "hover":
-        return perturbations.HoverPolicy()
+        # at the first move: a policy that stalls there, whatever the task's length
+        return perturbations.HoverPolicy(move=0)
     if name == "wrong_object":
-        return perturbations.WrongObjectPolicy()
+        return perturbations.WrongObjectPolicy(move=0)
     if name == "grasp_drop":
         return _Switching(_first_grasp_secured, _open_close)
     if name == "partial":

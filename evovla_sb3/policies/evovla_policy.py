@@ -210,16 +210,24 @@ class EvoVLAPolicy(MultiInputActorCriticPolicy):
         latent_vf = self.mlp_extractor.forward_critic(features)
         return self.value_net(latent_vf), self.value_net_intrinsic(latent_vf)
 
-    def evaluate_actions_dual(
-        self, obs: PyTorchObs, actions: th.Tensor
-    ) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor | None]:
-        """``(v_e, v_i, log_prob, entropy)``: SB3's ``evaluate_actions`` plus V_i."""
+    def evaluate_actions_dual(self, obs: PyTorchObs, actions: th.Tensor, chunk: bool = False):
+        """``(v_e, v_i, log_prob, entropy)``: SB3's ``evaluate_actions`` plus V_i.
+
+        With ``chunk=True`` the action chunk of the same forward pass comes fifth (as
+        :meth:`predict_action_chunk` gives it), for losses on the whole chunk (the clone anchor
+        of :class:`~evovla_sb3.algos.DualValuePPO`) without a second pass.
+        """
         latent_pi, latent_vf = self._latents(obs)
         distribution = self._get_action_dist_from_latent(latent_pi)
         log_prob = distribution.log_prob(actions)
         values = self.value_net(latent_vf)
         entropy = distribution.entropy()
-        return values, self.value_net_intrinsic(latent_vf), log_prob, entropy
+        out = (values, self.value_net_intrinsic(latent_vf), log_prob, entropy)
+        return (*out, self._chunk_from_latent(latent_pi)) if chunk else out
+
+    def _chunk_from_latent(self, latent_pi: th.Tensor) -> th.Tensor:
+        heads = [self.action_net, *self.chunk_heads]
+        return th.stack([head(latent_pi) for head in heads], dim=1)
 
     # ------------------------------------------------------------------ action chunk
     def predict_action_chunk(self, obs) -> th.Tensor:
@@ -233,6 +241,4 @@ class EvoVLAPolicy(MultiInputActorCriticPolicy):
         if not all(isinstance(v, th.Tensor) for v in obs.values()):
             obs, _ = self.obs_to_tensor(obs)
         features = BaseModel.extract_features(self, obs, self.pi_features_extractor)
-        latent_pi = self.mlp_extractor.forward_actor(features)
-        heads = [self.action_net, *self.chunk_heads]
-        return th.stack([head(latent_pi) for head in heads], dim=1)
+        return self._chunk_from_latent(self.mlp_extractor.forward_actor(features))

@@ -34,7 +34,13 @@ import numpy as np
 
 from evovla_sb3.errors import InvalidConfigError
 
-__all__ = ["ExplorationBudget", "check_budget"]
+__all__ = ["DEFAULT_BUDGET", "ExplorationBudget", "check_budget"]
+
+#: the default budget per stage (``ShapingConfig.exploration_budget``): with it the reward probes
+#: rank the expert above every scripted non-solution on all three tasks, with fresh and with
+#: trained world models, in both returns (docs/rewards.md, "Exploration budget and reward
+#: probes"); None is the paper's uncapped reward
+DEFAULT_BUDGET = 0.5
 
 
 def check_budget(budget) -> float | None:

@@ -43,14 +43,22 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from evovla_sb3.errors import InvalidConfigError
-from evovla_sb3.rewards.budget import ExplorationBudget, check_budget
+from evovla_sb3.rewards.budget import DEFAULT_BUDGET, ExplorationBudget, check_budget
 from evovla_sb3.rewards.memory import MemoryConfig
 from evovla_sb3.rewards.poe import POEConfig
 from evovla_sb3.rewards.sar import SARConfig
 from evovla_sb3.rewards.terms import CuriosityTerm, ProgressTerm, StageTerm, relative_pose_batch
 from evovla_sb3.rewards.threads import REWARD_THREADS, check_threads
 
-__all__ = ["ABLATIONS", "TERM_KEYS", "EvoVLAShaping", "ShapingConfig", "check_rho", "combine"]
+__all__ = [
+    "ABLATIONS",
+    "INTRINSIC_TERMS",
+    "TERM_KEYS",
+    "EvoVLAShaping",
+    "ShapingConfig",
+    "check_rho",
+    "combine",
+]
 
 # info keys written by the shaping (DESIGN section 10), in the order they are reported
 TERM_KEYS = (
@@ -62,6 +70,8 @@ TERM_KEYS = (
     "reward_budget",
     "reward_intrinsic",
 )
+#: the terms whose sum is ``reward_intrinsic`` (``reward_progress_base`` is r_prog's input)
+INTRINSIC_TERMS = ("reward_stage", "reward_curiosity", "reward_progress", "reward_budget")
 ABLATIONS = ("no_hard_negatives", "no_smoothing", "no_memory", "no_poe")
 
 # A pose reader: env index and target object -> ((ee_pos, ee_quat), (obj_pos, obj_quat), yaw
@@ -110,7 +120,9 @@ class ShapingConfig:
             memory), int >= 1, or None to keep torch's setting; default 1
             (:mod:`~evovla_sb3.rewards.threads`: their ops are too small to share).
         exploration_budget: most ``r_cur + r_prog`` paid per stage of an episode, finite >= 0,
-            or None (the paper's reward: no cap); :mod:`~evovla_sb3.rewards.budget`.
+            or None (the paper's reward: no cap, under which random motion out-earns the
+            expert); default :data:`~evovla_sb3.rewards.budget.DEFAULT_BUDGET` (0.5, our
+            reading; :mod:`~evovla_sb3.rewards.budget`).
     """
 
     rho: float = 0.6
@@ -120,7 +132,7 @@ class ShapingConfig:
     seed: int = 0
     device: str = "cpu"
     torch_threads: int | None = REWARD_THREADS
-    exploration_budget: float | None = None
+    exploration_budget: float | None = DEFAULT_BUDGET
 
     def __post_init__(self) -> None:
         self.rho = check_rho(self.rho)

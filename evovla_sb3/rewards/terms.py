@@ -212,10 +212,14 @@ class ProgressTerm:
         self.config = self.memory.config
         self.n_envs = int(n_envs)
         self.last_loss = float("nan")
+        #: whether :meth:`step` trains the memory; False holds its weights (the context tokens
+        #: the policy reads then stop drifting: ``TrainConfig.freeze_memory``)
+        self.learning = True
 
     def step(self, latent, r_base, progress=None) -> dict[str, np.ndarray]:
         """One memory step on ``latent`` ``(n, D)`` with ``r_base`` ``(n,)``, then training on
-        ``progress`` ``(n,)``, the SAR window sum of the same frames (None: no training); a
+        ``progress`` ``(n,)``, the SAR window sum of the same frames (None, or ``learning``
+        False: no training); a
         closed BPTT window's gradient step then runs in the background, over the env step.
 
         Returns ``r_prog``, ``progress_gate``, ``gate`` ``(n,)``, ``context`` ``(n, K, d)``
@@ -223,7 +227,7 @@ class ProgressTerm:
         """
         with intra_op_threads(self.threads):
             res = self.memory.step(np.asarray(latent, np.float32), np.asarray(r_base, np.float32))
-            if progress is not None:
+            if progress is not None and self.learning:
                 self.last_loss = self.memory.learn(np.asarray(progress, np.float32))
         return {
             "r_prog": res["r_prog"].cpu().numpy().astype(np.float64),

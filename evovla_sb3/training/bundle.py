@@ -56,6 +56,7 @@ __all__ = [
 
 BUNDLE_FORMAT = "evovla-bundle-v1"
 META = "bundle.json"
+ANCHOR = "anchor_policy.pt"  # optional: the clone anchor's weights (tensors only)
 STEP_DIR = re.compile(r"^step_(\d+)$")
 # per-env buffers of LongHorizonMemory: episode state, reset at every episode start
 _LHM_EPISODE_BUFFERS = ("items", "valid", "timestamps", "uses", "t", "gru_state", "prev_x")
@@ -187,6 +188,9 @@ def save_bundle(
     (tmp / "normalization.json").write_text(json.dumps(stats, indent=1) + "\n")
     th.save(shaping_state(shaping), tmp / "shaping_state.pt")
     th.save(rng_state(), tmp / "rng.pt")
+    anchor = getattr(model, "anchor_policy", None)
+    if anchor is not None:  # the clone DualValuePPO's anchor loss holds the policy to
+        th.save(anchor.state_dict(), tmp / ANCHOR)
     (tmp / "history.json").write_text(json.dumps(history, indent=1) + "\n")
     meta = {
         "format": BUNDLE_FORMAT,
@@ -242,6 +246,11 @@ class Bundle:
 
     def rng_state(self) -> dict:
         return th.load(self.path / "rng.pt", weights_only=False)
+
+    def anchor_state(self) -> dict | None:
+        """The clone anchor's policy weights (None: the run kept no anchor)."""
+        path = self.path / ANCHOR
+        return th.load(path, weights_only=True) if path.is_file() else None
 
     def load_model(self, env=None, device: str = "cpu"):
         """The SB3 model (DualValuePPO or PPO as saved), optionally bound to ``env``."""
@@ -301,14 +310,15 @@ def latest_bundle(checkpoints: str | Path) -> Path | None:
 
 
 def prune_bundles(checkpoints: str | Path, keep: int = 3) -> list[Path]:
-    """Delete all but the ``keep`` highest-step complete bundles under ``checkpoints``."""
+    """Delete all but the ``keep`` highest-step complete bundles under ``checkpoints``, and
+    the step-0 bundle: the BC clone PPO started from (``init_from`` of later studies)."""
     folder = Path(checkpoints)
     steps = []
     for child in folder.iterdir() if folder.is_dir() else []:
         match = STEP_DIR.match(child.name)
         if match and (child / META).is_file():
             steps.append((int(match.group(1)), child))
-    doomed = [path for _, path in sorted(steps)[:-keep]] if keep > 0 else []
+    doomed = [path for step, path in sorted(steps)[:-keep] if step > 0] if keep > 0 else []
     for path in doomed:
         shutil.rmtree(path, ignore_errors=True)
     return doomed

@@ -3,7 +3,8 @@
 Periodic evaluation and checkpoints happen at the start of a rollout, i.e. right after PPO's
 update of the previous one: the saved model has learned from every step it counts, so a resumed
 run loses only the episodes in progress. Reward terms are averaged per rollout from the infos
-(``r_e`` from the env reward where the infos carry no ``reward_extrinsic``, the baselines).
+(``r_e`` from the env reward where the infos carry no ``reward_extrinsic``, the baselines), and
+summed per tracker stage (``info["stage"]``) into ``history["terms_by_stage"]``.
 """
 
 from __future__ import annotations
@@ -86,6 +87,13 @@ class TrainCallback(BaseCallback):
             for key in TERM_KEYS:
                 if key in info:
                     self._sums[key] = self._sums.get(key, 0.0) + float(info[key])
+            if "stage" in info:  # the terms per tracker stage, summed over the whole run
+                by_stage = self.history.setdefault("terms_by_stage", {})
+                row = by_stage.setdefault(str(int(info["stage"])), {"steps": 0})
+                row["steps"] += 1
+                for key in TERM_KEYS:
+                    if key in info:
+                        row[key] = row.get(key, 0.0) + float(info[key])
             if "episode" in info:
                 self._sums["episodes"] = self._sums.get("episodes", 0.0) + 1
                 self._sums["successes"] = self._sums.get("successes", 0.0) + float(

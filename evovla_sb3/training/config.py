@@ -37,6 +37,7 @@ from evovla_sb3.rewards.shaping import ABLATIONS
 __all__ = ["BASELINES", "ConfigError", "PPOSettings", "TrainConfig", "load_config"]
 
 BASELINES = ("evovla", "bc_ppo", "ppo")
+HR_EVALUATORS = ("shipped", "run")
 
 
 class ConfigError(EvoVLAError, ValueError):
@@ -48,7 +49,9 @@ class PPOSettings:
     """PPO hyperparameters (paper Table 7 where it gives them).
 
     Attributes:
-        learning_rate: Adam step size, (0, 1) (paper 3e-4).
+        learning_rate: Adam step size, (0, 1) (paper 3e-4; default 1e-4: fine-tuning a clone,
+            Adam moves every weight by about this much per update whatever the gradient's
+            size, and 3e-4 undid the clone within 64 updates, docs/training.md).
         n_steps: rollout length per env, int >= 8.
         batch_size: minibatch size, int >= 8 (paper 256).
         n_epochs: optimization epochs per rollout, int >= 1.
@@ -59,9 +62,17 @@ class PPOSettings:
         vf_coef: value-loss weight >= 0.
         max_grad_norm: gradient clip > 0 (paper 0.5).
         rho: intrinsic weight in the advantage, [0, 1] (paper 0.6; evovla only).
+        anchor_coef: weight of the clone anchor, a KL-style penalty on the action chunk's
+            distance from the BC policy's at the rollout observations, finite >= 0 (0: none,
+            the paper's PPO; default 1: measured to hold the Stack clone where plain PPO lost
+            it; :class:`~evovla_sb3.algos.DualValuePPO`). Acts only after a BC phase.
+        critic_warmup_steps: PPO environment steps (all envs) during which only the critics
+            learn from the policy's own rollouts, int >= 0 (0: none).
+        trainable: which policy parameters PPO moves: ``"all"`` (the paper) or ``"heads"``
+            (the features extractor stays as BC left it).
     """
 
-    learning_rate: float = 3e-4
+    learning_rate: float = 1e-4
     n_steps: int = 128
     batch_size: int = 256
     n_epochs: int = 4
@@ -72,6 +83,9 @@ class PPOSettings:
     vf_coef: float = 0.5
     max_grad_norm: float = 0.5
     rho: float = 0.6
+    anchor_coef: float = 1.0
+    critic_warmup_steps: int = 0
+    trainable: str = "all"
 
 
 # (low, high, low inclusive, high inclusive) for each numeric field
@@ -84,8 +98,9 @@ _PPO_RANGES = {
     "vf_coef": (0, math.inf, True, False),
     "max_grad_norm": (0, math.inf, False, False),
     "rho": (0, 1, True, True),
+    "anchor_coef": (0, math.inf, True, False),
 }
-_PPO_INTS = {"n_steps": 8, "batch_size": 8, "n_epochs": 1}
+_PPO_INTS = {"n_steps": 8, "batch_size": 8, "n_epochs": 1, "critic_warmup_steps": 0}
 
 
 @dataclass
@@ -105,9 +120,10 @@ class TrainConfig:
         bc_shift: random-shift augmentation of the camera images during BC, px, int in [0, 16]
             (0, the default: none; measured at 4 px on Stack with 20 demos, docs/training.md).
         bc_lr: Adam learning rate of behaviour cloning (and of its DAgger refits), (0, 1).
-        dagger_rounds: DAgger rounds after BC, int >= 0 (0: BC on the demos alone; default 4,
-            with the expert in half the steps of every round and 4 epochs per refit: the Stack
-            pixel clone went from 16% to 70% ensembled, 26% to 68% by the first action,
+        dagger_rounds: DAgger rounds after BC, int >= 0 (0: BC on the demos alone; default 2,
+            which keeps the main job within 20 minutes; 4 rounds, with the expert in half the
+            steps of every round and 4 epochs per refit, took the Stack pixel clone from 16% to
+            70% ensembled in 11 minutes of BC: ``configs/clone_dagger4.toml``,
             docs/training.md). Each round
             rolls the policy out (mixed with the scripted expert), labels every visited state
             with the expert's action (:mod:`evovla_sb3.data.dagger`) and refits BC on the
@@ -155,14 +171,25 @@ class TrainConfig:
         backbone: policy image backbone name (see ``evovla_sb3.policies``).
         features_dim: width of the policy's fused trunk, int in [8, 4096].
         device: torch device for the policy, world models and memory ("cpu", "cuda", "auto").
+        exploration_budget: the shaping's exploration budget per stage (evovla only), finite
+            >= 0, or None for the paper's uncapped curiosity (the default 0.5 is
+            :data:`~evovla_sb3.rewards.budget.DEFAULT_BUDGET`: the reward probes rank right
+            with it on every task, docs/rewards.md).
+        hr_evaluator: the scorer of the evaluations' Hallucination Rate: ``"shipped"`` (the
+            default: the task's shipped compact evaluator for every method, so HR compares
+            across baselines and ablations) or ``"run"`` (the run's own evaluator, through its
+            shaping; the baselines' through a probe of it).
+        freeze_memory: whether the LHM memory stops learning once BC is done, bool. Its context
+            tokens are policy inputs; trained on online, they drift under the cloned policy
+            (docs/training.md, "PPO from the clone"). The memory still gates r_prog.
         ppo: :class:`PPOSettings`.
     """
 
     task: str = "stack"
     baseline: str = "evovla"
-    # sized for <= 20 min on 2 CPU cores (measured 2026-12-15: ~85 PPO steps/s with the full
-    # shaping at 64 px and 4 envs; a failed 400-step evaluation batch of 4 episodes takes ~21 s)
-    total_steps: int = 24576
+    # sized for <= 20 min on 2 CPU cores from an empty cache (docs/cli.md, "evovla train": the
+    # phases' wall times as measured; a failed 400-step evaluation batch of 4 episodes ~21 s)
+    total_steps: int = 12288
     seed: int = 0
     n_envs: int = 4
     image_size: int = 64
@@ -171,7 +198,7 @@ class TrainConfig:
     bc_epochs: int = 20
     bc_shift: int = 0
     bc_lr: float = 1e-3
-    dagger_rounds: int = 4
+    dagger_rounds: int = 2
     dagger_episodes: int = 12
     dagger_beta: float = 0.5
     dagger_beta_decay: float = 1.0
@@ -195,6 +222,9 @@ class TrainConfig:
     backbone: str = "cnn"
     features_dim: int = 256
     device: str = "cpu"
+    freeze_memory: bool = True
+    hr_evaluator: str = "shipped"
+    exploration_budget: float | None = 0.5
 
     @property
     def reads_velocities(self) -> bool:
@@ -280,6 +310,14 @@ def _ppo(data: Any, source: str | None) -> PPOSettings:
         name = f"ppo.{key}"
         if key in _PPO_INTS:
             out[key] = _check_int(value, name, _PPO_INTS[key], None, source)
+        elif key == "trainable":
+            from evovla_sb3.algos.dual_ppo import TRAINABLE
+
+            if value not in TRAINABLE:
+                raise ConfigError(
+                    f"{_where(source, name)} = {value!r}; choose one of {', '.join(TRAINABLE)}"
+                )
+            out[key] = value
         else:
             out[key] = _check_real(value, name, _PPO_RANGES[key], source)
     return PPOSettings(**out)
@@ -305,7 +343,7 @@ def config_from_dict(data: dict, source: str | None = None) -> TrainConfig:
             out[key] = _check_real(value, key, _REALS[key], source)
         elif key == "policy_velocities" and value is None:
             out[key] = None
-        elif key in ("privileged", "policy_velocities"):
+        elif key in ("privileged", "policy_velocities", "freeze_memory"):
             if not isinstance(value, bool):
                 raise ConfigError(f"{_where(source, key)} = {value!r} must be true or false")
             out[key] = value
@@ -332,6 +370,12 @@ def config_from_dict(data: dict, source: str | None = None) -> TrainConfig:
                     f"{', '.join(ABLATIONS)}"
                 )
             out[key] = list(value)
+        elif key == "exploration_budget":
+            out[key] = (
+                None
+                if value is None
+                else _check_real(value, key, (0, math.inf, True, False), source)
+            )
         elif key == "max_episode_steps":
             out[key] = None if value is None else _check_int(value, key, 8, None, source)
         elif key == "demos_dir":
@@ -346,6 +390,12 @@ def config_from_dict(data: dict, source: str | None = None) -> TrainConfig:
             if value not in EXECUTORS:
                 raise ConfigError(
                     f"{_where(source, key)} = {value!r}; choose one of {', '.join(EXECUTORS)}"
+                )
+            out[key] = value
+        elif key == "hr_evaluator":
+            if value not in HR_EVALUATORS:
+                raise ConfigError(
+                    f"{_where(source, key)} = {value!r}; choose one of {', '.join(HR_EVALUATORS)}"
                 )
             out[key] = value
         elif key in ("backbone", "device"):

@@ -138,7 +138,11 @@ def shaping_config_for(config) -> ShapingConfig | None:
     if config.baseline != "evovla":
         return None
     return ShapingConfig.ablation(
-        *config.ablations, rho=config.ppo.rho, seed=config.seed, device=config.device
+        *config.ablations,
+        rho=config.ppo.rho,
+        seed=config.seed,
+        device=config.device,
+        exploration_budget=config.exploration_budget,
     )
 
 

@@ -63,7 +63,7 @@ __all__ = ["DEVICES", "TrainInputError", "cache_root", "prepare", "run_training"
 
 DEVICES = ("cpu", "cuda", "auto")
 CHUNK_SIZE = 8  # DESIGN section 6 / paper Table 7
-KEEP_BUNDLES = 3  # periodic bundles kept in out/checkpoints (the oldest are deleted)
+KEEP_BUNDLES = 3  # newest periodic bundles kept (older deleted; step 0, the clone, stays)
 
 
 class TrainInputError(EvoVLAError, ValueError):
@@ -266,6 +266,8 @@ class _Run:
         self.model = self.venv = self.eval_venv = None
         self.progress = None  # the live progress display, when one is up (rich allows one)
         self.eval_seed = config.seed + EVAL_SEED_OFFSET
+        self.memory_frozen = False  # the LHM memory's weights held (after BC, freeze_memory)
+        self.shipped_evaluator = None  # loaded on the first evaluation (hr_evaluator)
 
     def meta(self) -> dict:
         p = self.prepared
@@ -297,6 +299,20 @@ class _Run:
             prune_bundles(self.out / "checkpoints", KEEP_BUNDLES)
         return path
 
+    def _shipped_evaluator(self):
+        """The shipped evaluator that scores every method's HR (``hr_evaluator = "shipped"``),
+        or None: the run's own scores it (asked for, no camera, or a task that ships none,
+        e.g. an unseen task of ``evovla deploy``)."""
+        from evovla_sb3.rewards.compact import SHIPPED_DIR, load_default_evaluator
+
+        cfg = self.config
+        path = SHIPPED_DIR / f"{cfg.task}.pt"
+        if cfg.privileged or cfg.hr_evaluator != "shipped" or not path.is_file():
+            return None
+        if self.shipped_evaluator is None:
+            self.shipped_evaluator = load_default_evaluator(cfg.task)
+        return self.shipped_evaluator
+
     def evaluate(self, episodes: int, label: str) -> dict:
         from evovla_sb3.rewards.sar import SARConfig
 
@@ -317,8 +333,12 @@ class _Run:
         train_shaping = shaping_of(self.venv)
         if train_shaping is not None:  # the eval shaping starts from the training weights
             copy_shaping_weights(train_shaping, shaping_of(self.eval_venv))
+            _hold_memory(self, shaping_of(self.eval_venv))
         probe = None
-        if self.shaping_config is None and not self.config.privileged:
+        shipped = self._shipped_evaluator()
+        if shipped is not None:
+            probe = (shipped, self.prepared.dictionary, SARConfig())
+        elif self.shaping_config is None and not self.config.privileged:
             probe = (self.prepared.evaluator, self.prepared.dictionary, SARConfig())
         own = self.progress is None
         progress = _progress(self.console, TextColumn("SR {task.fields[sr]}")) if own else None
@@ -350,6 +370,7 @@ class _Run:
                 progress.remove_task(bar)
         out = {"step": int(self.model.num_timesteps), "label": label, **result.to_json()}
         out["hr_stage_map"] = self.prepared.stage_map_source
+        out["hr_evaluator"] = "shipped" if shipped is not None else "run"
         out["executor"] = self.config.executor
         return out
 
@@ -384,14 +405,12 @@ def policy_kwargs_for(config: TrainConfig) -> dict:
 
 
 def _build_model(config: TrainConfig, venv, out: Path):
-    from stable_baselines3 import PPO
-
     from evovla_sb3.algos import DualValuePPO
     from evovla_sb3.policies import EvoVLAPolicy
 
     p = config.ppo
-    # PPOSettings' fields are SB3's keyword names; rho is DualValuePPO's alone
-    kwargs = {k: v for k, v in asdict(p).items() if k != "rho"}
+    # PPOSettings' fields are DualValuePPO's keyword names
+    kwargs = asdict(p)
     kwargs.update(
         seed=config.seed,
         device=config.device,
@@ -399,9 +418,32 @@ def _build_model(config: TrainConfig, venv, out: Path):
         policy_kwargs=policy_kwargs_for(config),
         verbose=0,
     )
-    if config.baseline == "evovla":
-        return DualValuePPO(EvoVLAPolicy, venv, rho=p.rho, **kwargs)
-    return PPO(EvoVLAPolicy, venv, **kwargs)
+    if config.baseline != "evovla":
+        # the baselines: no intrinsic stream, so rho = 0 gives SB3 PPO's advantages and
+        # returns exactly (tests/test_dual_ppo.py), with the same fine-tuning levers as evovla
+        kwargs.update(rho=0.0, vf_coef_intrinsic=0.0)
+    return DualValuePPO(EvoVLAPolicy, venv, **kwargs)
+
+
+def _start_fine_tuning(run: _Run, cloned: bool, anchor: dict | None = None) -> None:
+    """What PPO needs once BC is done: the clone anchor (``ppo.anchor_coef``; ``anchor``: the
+    weights a resumed run saved) and the frozen LHM memory (``freeze_memory``). ``cloned``:
+    whether the policy is a clone (BC ran, or ``init_from``); PPO from scratch has nothing
+    to anchor to, and its memory keeps learning."""
+    if cloned:
+        run.model.set_anchor(anchor)
+    run.memory_frozen = run.config.freeze_memory and cloned
+    _hold_memory(run, shaping_of(run.venv))
+
+
+def _clones(config: TrainConfig) -> bool:
+    """Whether the run's PPO starts from a BC clone."""
+    return config.baseline != "ppo" and config.bc_epochs > 0
+
+
+def _hold_memory(run: _Run, shaping) -> None:
+    if shaping is not None and shaping.progress is not None:
+        shaping.progress.learning = not run.memory_frozen
 
 
 def _act_through_executor(run: _Run) -> None:
@@ -486,6 +528,8 @@ def run_training(
             _act_through_executor(run)
             run.model.tensorboard_log = str(out / "tb")
             restore_shaping(shaping_of(run.venv), bundle.shaping_state(), episodes=True)
+            anchor = bundle.anchor_state()
+            _start_fine_tuning(run, anchor is not None or _clones(config), anchor)
             restore_rng(bundle.rng_state())
             run.venv.seed(config.seed + TRAIN_SEED_OFFSET + run.model.num_timesteps)
         else:
@@ -493,22 +537,30 @@ def run_training(
             if init_bundle is not None:
                 start = init_bundle.load_model(device=config.device)
                 run.model.policy.load_state_dict(start.policy.state_dict())
+                # the shaping's world models and memory as the clone was trained beside them
+                # (the memory's tokens are policy inputs)
+                # (BundleError when the bundle's shaping has other world models or memory)
+                if shaping_config is not None:
+                    restore_shaping(
+                        shaping_of(run.venv), init_bundle.shaping_state(), episodes=False
+                    )
                 history["init_from"] = str(init_bundle.path)
             run.venv.seed(config.seed + TRAIN_SEED_OFFSET)
             t0 = time.perf_counter()
-            if config.baseline != "ppo" and config.bc_epochs > 0:
+            if _clones(config):
                 warm_start(run, console)
             phases["bc"] += time.perf_counter() - t0
             _act_through_executor(run)  # after DAgger, which acts on the plain envs
+            _start_fine_tuning(run, _clones(config) or init_bundle is not None)
             t0 = time.perf_counter()
-            warm = config.baseline != "ppo" and config.bc_epochs > 0
+            warm = _clones(config)
             label = "BC only" if warm else "initial"
             first = run.evaluate(
                 config.bc_eval_episodes if warm else config.periodic_eval_episodes, label
             )
             phases["eval"] += time.perf_counter() - t0
             history["evals"].append(first)
-            if config.baseline != "ppo" and config.bc_epochs > 0:
+            if warm:
                 history["bc"]["bc_only"] = first
             run.checkpoint()
         _learn(run, bundle is not None)

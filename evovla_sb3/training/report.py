@@ -23,7 +23,15 @@ from pathlib import Path
 from evovla_sb3.evaluation.checkpoint import wilson
 from evovla_sb3.fileio import atomic_write_text
 
-__all__ = ["build_report", "new_history", "sample_efficiency", "write_figures", "write_report"]
+__all__ = [
+    "build_report",
+    "new_history",
+    "reward_balance_warnings",
+    "sample_efficiency",
+    "terms_by_stage",
+    "write_figures",
+    "write_report",
+]
 
 SR_TARGET = 0.5
 PHASES = ("prepare_demos", "prepare_dictionary", "prepare_evaluator", "bc", "ppo", "eval")
@@ -59,6 +67,72 @@ def sample_efficiency(evals: list[dict], total_steps: int, target: float = SR_TA
     }
 
 
+#: the intrinsic terms compared for balance: each as it enters r_i, curiosity net of the
+#: exploration budget (the budget exists to take curiosity back, so apart they would always
+#: look unbalanced)
+BALANCE_TERMS = ("reward_stage", "reward_curiosity", "reward_progress")
+BALANCE_RATIO = 10.0
+
+
+def reward_balance_warnings(rollouts: list[dict], ratio: float = BALANCE_RATIO) -> list[dict]:
+    """Windows (rollouts, merged when consecutive) where one intrinsic term's mean magnitude is
+    ``ratio`` times or more that of every other: a term that dominates by accident.
+
+    >>> rows = [{"step": 512, "reward_stage": 0.005, "reward_curiosity": 0.1},
+    ...         {"step": 1024, "reward_stage": 0.005, "reward_curiosity": 0.1},
+    ...         {"step": 1536, "reward_stage": 0.05, "reward_curiosity": 0.1}]
+    >>> reward_balance_warnings(rows)[0]["text"]
+    'reward_curiosity is 20x reward_stage over steps 512-1024 (2 rollouts)'
+    """
+    flagged = []
+    for row in rollouts:
+        sizes = {}
+        for key in BALANCE_TERMS:
+            if row.get(key) is not None:
+                value = row[key]
+                if key == "reward_curiosity":
+                    value += row.get("reward_budget") or 0.0
+                sizes[key] = abs(value)
+        if len(sizes) < 2:
+            flagged.append(None)
+            continue
+        top = max(sizes, key=sizes.get)
+        second = max(v for k, v in sizes.items() if k != top)
+        hit = sizes[top] > 0 and sizes[top] >= ratio * second
+        runner = max((k for k in sizes if k != top), key=sizes.get)
+        flagged.append((top, runner, sizes[top] / max(second, 1e-12)) if hit else None)
+    out: list[dict] = []
+    for index, (row, flag) in enumerate(zip(rollouts, flagged, strict=True)):
+        if flag is None:
+            continue
+        term, other, factor = flag
+        if out and out[-1]["term"] == term and flagged[index - 1] is not None:
+            out[-1].update(to_step=row["step"], rollouts=out[-1]["rollouts"] + 1)
+            out[-1]["ratio"] = min(out[-1]["ratio"], factor)
+        else:
+            out.append(dict(term=term, over=other, ratio=factor, from_step=row["step"],
+                            to_step=row["step"], rollouts=1))  # fmt: skip
+    for w in out:
+        w["ratio"] = round(w["ratio"], 1)
+        w["text"] = (
+            f"{w['term']} is {w['ratio']:g}x {w['over']} over steps {w['from_step']}-"
+            f"{w['to_step']} ({w['rollouts']} rollout{'s' if w['rollouts'] > 1 else ''})"
+        )
+    return out
+
+
+def terms_by_stage(history: dict) -> dict[str, dict]:
+    """Mean per step of every reward term while the tracker was in each stage (PPO rollouts)."""
+    out = {}
+    for stage, row in sorted(history.get("terms_by_stage", {}).items(), key=lambda kv: int(kv[0])):
+        steps = max(row["steps"], 1)
+        out[stage] = {
+            "steps": row["steps"],
+            **{k: v / steps for k, v in row.items() if k != "steps"},
+        }
+    return out
+
+
 def build_report(history: dict, final: dict, config: dict, step: int, extra: dict) -> dict:
     """The report dict: config, final SR (95% Wilson interval), HR, BC-only SR, efficiency."""
     successes = int(sum(final.get("successes", [])))
@@ -87,12 +161,15 @@ def build_report(history: dict, final: dict, config: dict, step: int, extra: dic
             "hr_above_theta": final.get("hr_above_theta"),
             "stage_progress": final.get("stage_progress"),
             "hr_stage_map": final.get("hr_stage_map"),
+            "hr_evaluator": final.get("hr_evaluator"),
             "executor": final.get("executor", "first"),
         },
         "bc_only": bc_only,
         "sample_efficiency": sample_efficiency(history["evals"], step),
         "learning_curve": _curve(history["evals"], final, step),
         "reward_terms": history["rollouts"],
+        "reward_terms_by_stage": terms_by_stage(history),
+        "reward_warnings": reward_balance_warnings(history["rollouts"]),
         "wall_time_s": {k: round(v, 1) for k, v in history["phases"].items()},
         "wall_time_total_s": round(sum(history["phases"].values()), 1),
         "bc": {k: v for k, v in history.get("bc", {}).items() if k != "bc_only"},
@@ -164,6 +241,10 @@ def write_figures(report: dict, out: str | Path) -> list[Path]:
     fig.savefig(written[-1], dpi=100)
     plt.close(fig)
 
+    by_stage = report.get("reward_terms_by_stage") or {}
+    if by_stage:
+        written.append(_stage_figure(plt, by_stage, out / "reward_terms_by_stage.png"))
+
     phases = report["wall_time_s"]
     fig, ax = plt.subplots(figsize=(6, 3))
     ax.barh(list(phases), list(phases.values()))
@@ -173,6 +254,30 @@ def write_figures(report: dict, out: str | Path) -> list[Path]:
     fig.savefig(written[-1], dpi=100)
     plt.close(fig)
     return written
+
+
+def _stage_figure(plt, by_stage: dict, path: Path) -> Path:
+    """Grouped bars: each intrinsic term's mean per step in each tracker stage."""
+    import numpy as np
+
+    stages = list(by_stage)
+    keys = [k for k in (*BALANCE_TERMS, "reward_budget") if any(k in r for r in by_stage.values())]
+    fig, ax = plt.subplots(figsize=(max(6, 0.35 * len(stages) * max(len(keys), 1)), 3.5))
+    width = 0.8 / max(len(keys), 1)
+    x = np.arange(len(stages))
+    for j, key in enumerate(keys):
+        values = [by_stage[s].get(key, 0.0) for s in stages]
+        ax.bar(x + (j - (len(keys) - 1) / 2) * width, values, width, label=key[7:])
+    ax.axhline(0, color="grey", lw=0.6)
+    ax.set_xticks(x, [f"{s}\n({by_stage[s]['steps']})" for s in stages], fontsize=7)
+    ax.set(xlabel="tracker stage (PPO steps spent in it)", ylabel="mean per step",
+           title="intrinsic reward terms per stage")  # fmt: skip
+    if keys:
+        ax.legend(loc="best", fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
 
 
 def write_report(report: dict, out: str | Path) -> Path:
