@@ -60,7 +60,7 @@ def test_train_writes_report_figures_and_bundles(tiny_run):
     lo, hi = report["final"]["success_rate_ci95"]
     assert 0 <= lo <= report["final"]["success_rate"] <= hi <= 1
     assert report["bc_only"]["episodes"] == 2  # evaluated right after BC, before PPO
-    assert report["final"]["hr_evaluator"] == "shipped"  # one scorer for every method's HR
+    assert report["final"]["hr_evaluator"] == "run"  # the default: the run's own evaluator
     assert report["learning_curve"][0]["step"] == 0
     assert [r["step"] for r in report["reward_terms"]] == [32, 64]
     assert {"reward_stage", "reward_curiosity", "reward_intrinsic"} <= set(

@@ -175,10 +175,12 @@ class TrainConfig:
             >= 0, or None for the paper's uncapped curiosity (the default 0.5 is
             :data:`~evovla_sb3.rewards.budget.DEFAULT_BUDGET`: the reward probes rank right
             with it on every task, docs/rewards.md).
-        hr_evaluator: the scorer of the evaluations' Hallucination Rate: ``"shipped"`` (the
-            default: the task's shipped compact evaluator for every method, so HR compares
-            across baselines and ablations) or ``"run"`` (the run's own evaluator, through its
-            shaping; the baselines' through a probe of it).
+        hr_evaluator: the scorer of the evaluations' Hallucination Rate: ``"run"`` (the
+            default: the run's own evaluator, through its shaping; the baselines' through a
+            probe of it) or ``"shipped"`` (the task's shipped compact evaluator for every
+            method, so HR compares across baselines and ablations, as the studies in
+            ``configs/studies`` set it; a second scorer pass per evaluation step: +25% of the
+            evaluation time for evovla).
         freeze_memory: whether the LHM memory stops learning once BC is done, bool. Its context
             tokens are policy inputs; trained on online, they drift under the cloned policy
             (docs/training.md, "PPO from the clone"). The memory still gates r_prog.
@@ -223,7 +225,7 @@ class TrainConfig:
     features_dim: int = 256
     device: str = "cpu"
     freeze_memory: bool = True
-    hr_evaluator: str = "shipped"
+    hr_evaluator: str = "run"
     exploration_budget: float | None = 0.5
 
     @property
