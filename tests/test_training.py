@@ -361,3 +361,21 @@ def test_dagger_on_envs_from_a_source_is_refused_before_any_work(tmp_path):
         run_training(cfg, tmp_path / "run", cache=tmp_path / "cache", source=object())
     assert not (tmp_path / "run").exists()
     assert TrainConfig().dagger_rounds > 0  # the default `evovla train` runs DAgger
+
+
+def test_hr_evaluator_shipped_scores_with_the_tasks_evaluator():
+    from conftest import TINY_TRAIN
+
+    from evovla_sb3.rewards.compact import CompactEvaluator
+    from evovla_sb3.training.pipeline import _Run
+
+    def scorer(**changes):
+        config = config_from_dict({**TINY_TRAIN, **changes})
+        return _Run(config, None, None, {}, None, {}, None, None)._shipped_evaluator()
+
+    assert scorer() is None  # the default: the run's own evaluator scores HR
+    assert isinstance(scorer(hr_evaluator="shipped"), CompactEvaluator)
+    # no camera, no HR
+    assert scorer(hr_evaluator="shipped", privileged=True, baseline="bc_ppo") is None
+    with pytest.raises(ConfigError, match="choose one of shipped, run"):
+        config_from_dict({"hr_evaluator": "mine"})
