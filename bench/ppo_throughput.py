@@ -49,7 +49,7 @@ def build_shaped(args):
     from evovla_sb3.stages.pipeline import load_shipped_dictionary
     from evovla_sb3.training.config import config_from_dict
     from evovla_sb3.training.envs import make_venv, shaping_config_for
-    from evovla_sb3.training.pipeline import _build_model
+    from evovla_sb3.training.model import build_model
     from evovla_sb3.wrappers import VecTemporalEnsemble
 
     ppo = {"n_steps": args.n_steps, "batch_size": args.batch_size, "n_epochs": args.n_epochs}
@@ -64,7 +64,7 @@ def build_shaped(args):
         load_default_evaluator(args.task),
         load_shipped_dictionary(args.task),
     )
-    model = _build_model(config, venv, Path(tempfile.mkdtemp(prefix="ppo_throughput-")))
+    model = build_model(config, venv, Path(tempfile.mkdtemp(prefix="ppo_throughput-")))
     model.tensorboard_log = None  # as the PPO beside it: no event files
     model.set_anchor()
     model.set_env(VecTemporalEnsemble(venv, model.policy))

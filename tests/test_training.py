@@ -312,7 +312,7 @@ def test_relative_poses_give_offsets_and_their_millimetre_fovea():
 
 def test_policies_read_the_velocities_with_cameras_only_by_default():
     from evovla_sb3.policies.extractor import PROPRIO_POLICY_INDICES
-    from evovla_sb3.training.pipeline import policy_kwargs_for
+    from evovla_sb3.training.model import policy_kwargs_for
 
     assert PROPRIO_POLICY_INDICES == tuple(range(14))
     privileged = {"baseline": "bc_ppo", "privileged": True}

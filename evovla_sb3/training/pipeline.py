@@ -31,7 +31,7 @@ import hashlib
 import json
 import time
 import warnings
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 from rich.console import Console
@@ -55,6 +55,13 @@ from evovla_sb3.training.bundle import (
 )
 from evovla_sb3.training.config import TrainConfig
 from evovla_sb3.training.envs import TRAIN_SEED_OFFSET, make_venv, shaping_config_for, shaping_of
+from evovla_sb3.training.model import (
+    act_through_executor,
+    build_model,
+    clones,
+    hold_memory,
+    start_fine_tuning,
+)
 from evovla_sb3.training.report import build_report, new_history, write_figures, write_report
 from evovla_sb3.training.warm_start import progress_bar as _progress
 from evovla_sb3.training.warm_start import warm_start
@@ -62,7 +69,6 @@ from evovla_sb3.training.warm_start import warm_start
 __all__ = ["DEVICES", "TrainInputError", "cache_root", "prepare", "run_training", "validate_run"]
 
 DEVICES = ("cpu", "cuda", "auto")
-CHUNK_SIZE = 8  # DESIGN section 6 / paper Table 7
 KEEP_BUNDLES = 3  # newest periodic bundles kept (older deleted; step 0, the clone, stays)
 
 
@@ -333,7 +339,7 @@ class _Run:
         train_shaping = shaping_of(self.venv)
         if train_shaping is not None:  # the eval shaping starts from the training weights
             copy_shaping_weights(train_shaping, shaping_of(self.eval_venv))
-            _hold_memory(self, shaping_of(self.eval_venv))
+            hold_memory(self, shaping_of(self.eval_venv))
         probe = None
         shipped = self._shipped_evaluator()
         if shipped is not None:
@@ -385,78 +391,6 @@ def _check_same_policy(bundle: Bundle, config: TrainConfig) -> None:
             f"init_from {bundle.path}: its policy has {key} = {theirs!r}, this run {ours!r}; "
             f"set {key} = {theirs!r} in the config"
         )
-
-
-def policy_kwargs_for(config: TrainConfig) -> dict:
-    """EvoVLAPolicy's arguments for ``config``: the pixel policy, or the privileged-state MLP
-    (wider vector encoders and a 2 x 512 actor trunk: it must resolve millimetres)."""
-    from evovla_sb3.policies.extractor import PROPRIO_POLICY_INDICES
-
-    kwargs = dict(backbone=config.backbone, chunk_size=CHUNK_SIZE, features_dim=config.features_dim)
-    extractor: dict = {}
-    if not config.reads_velocities:
-        extractor["proprio_indices"] = PROPRIO_POLICY_INDICES
-    if config.privileged:
-        kwargs.update(allow_privileged=True, net_arch=dict(pi=[512, 512], vf=[256]))
-        extractor["vector_dim"] = 256
-    if extractor:
-        kwargs["features_extractor_kwargs"] = extractor
-    return kwargs
-
-
-def _build_model(config: TrainConfig, venv, out: Path):
-    from evovla_sb3.algos import DualValuePPO
-    from evovla_sb3.policies import EvoVLAPolicy
-
-    p = config.ppo
-    # PPOSettings' fields are DualValuePPO's keyword names
-    kwargs = asdict(p)
-    kwargs.update(
-        seed=config.seed,
-        device=config.device,
-        tensorboard_log=str(out / "tb"),
-        policy_kwargs=policy_kwargs_for(config),
-        verbose=0,
-    )
-    if config.baseline != "evovla":
-        # the baselines: no intrinsic stream, so rho = 0 gives SB3 PPO's advantages and
-        # returns exactly (tests/test_dual_ppo.py), with the same fine-tuning levers as evovla
-        kwargs.update(rho=0.0, vf_coef_intrinsic=0.0)
-    return DualValuePPO(EvoVLAPolicy, venv, **kwargs)
-
-
-def _start_fine_tuning(run: _Run, cloned: bool, anchor: dict | None = None) -> None:
-    """What PPO needs once BC is done: the clone anchor (``ppo.anchor_coef``; ``anchor``: the
-    weights a resumed run saved) and the frozen LHM memory (``freeze_memory``). ``cloned``:
-    whether the policy is a clone (BC ran, or ``init_from``); PPO from scratch has nothing
-    to anchor to, and its memory keeps learning."""
-    if cloned:
-        run.model.set_anchor(anchor)
-    run.memory_frozen = run.config.freeze_memory and cloned
-    _hold_memory(run, shaping_of(run.venv))
-
-
-def _clones(config: TrainConfig) -> bool:
-    """Whether the run's PPO starts from a BC clone."""
-    return config.baseline != "ppo" and config.bc_epochs > 0
-
-
-def _hold_memory(run: _Run, shaping) -> None:
-    if shaping is not None and shaping.progress is not None:
-        shaping.progress.learning = not run.memory_frozen
-
-
-def _act_through_executor(run: _Run) -> None:
-    """PPO's rollouts execute the chunk as the evaluation does: through the temporal ensemble
-    when ``executor = "ensemble"`` (:class:`~evovla_sb3.wrappers.VecTemporalEnsemble`).
-
-    Only PPO acts through the wrapper: DAgger's rollouts (which mix in the expert's actions)
-    and the critic warm-up run before it is put on, on the plain training envs."""
-    if run.config.executor == "ensemble":
-        from evovla_sb3.wrappers import VecTemporalEnsemble
-
-        run.venv = VecTemporalEnsemble(run.venv, run.model.policy)
-        run.model.set_env(run.venv)
 
 
 def run_training(
@@ -525,15 +459,15 @@ def run_training(
     try:
         if bundle is not None:
             run.model = bundle.load_model(env=run.venv, device=config.device)
-            _act_through_executor(run)
+            act_through_executor(run)
             run.model.tensorboard_log = str(out / "tb")
             restore_shaping(shaping_of(run.venv), bundle.shaping_state(), episodes=True)
             anchor = bundle.anchor_state()
-            _start_fine_tuning(run, anchor is not None or _clones(config), anchor)
+            start_fine_tuning(run, anchor is not None or clones(config), anchor)
             restore_rng(bundle.rng_state())
             run.venv.seed(config.seed + TRAIN_SEED_OFFSET + run.model.num_timesteps)
         else:
-            run.model = _build_model(config, run.venv, out)
+            run.model = build_model(config, run.venv, out)
             if init_bundle is not None:
                 start = init_bundle.load_model(device=config.device)
                 run.model.policy.load_state_dict(start.policy.state_dict())
@@ -547,13 +481,13 @@ def run_training(
                 history["init_from"] = str(init_bundle.path)
             run.venv.seed(config.seed + TRAIN_SEED_OFFSET)
             t0 = time.perf_counter()
-            if _clones(config):
+            if clones(config):
                 warm_start(run, console)
             phases["bc"] += time.perf_counter() - t0
-            _act_through_executor(run)  # after DAgger, which acts on the plain envs
-            _start_fine_tuning(run, _clones(config) or init_bundle is not None)
+            act_through_executor(run)  # after DAgger, which acts on the plain envs
+            start_fine_tuning(run, clones(config) or init_bundle is not None)
             t0 = time.perf_counter()
-            warm = _clones(config)
+            warm = clones(config)
             label = "BC only" if warm else "initial"
             first = run.evaluate(
                 config.bc_eval_episodes if warm else config.periodic_eval_episodes, label
