@@ -51,6 +51,25 @@ VARIANTS = {
     },
     "freeze_warmup": {"freeze_memory": True, "ppo": {"critic_warmup_steps": 2048}},
     "freeze_lr1e-4": {"freeze_memory": True, "ppo": {"learning_rate": 1e-4}},
+    # exploration: PPO's action is chunk row 0, one of ~8 rows the temporal ensemble averages,
+    # so the executed noise is ~1/8 of exp(bc_log_std); the anchor divides by the same std
+    "now": {"freeze_memory": True, "ppo": {"learning_rate": 1e-4, "anchor_coef": 1.0}},
+    "now_std-1": {
+        "freeze_memory": True,
+        "bc_log_std": -1.0,
+        "ppo": {"learning_rate": 1e-4, "anchor_coef": 1.0},
+    },
+    "now_std-1_anchor7": {
+        "freeze_memory": True,
+        "bc_log_std": -1.0,
+        "ppo": {"learning_rate": 1e-4, "anchor_coef": 7.4},
+    },
+    "now_std0": {
+        "freeze_memory": True,
+        "bc_log_std": 0.0,
+        "ppo": {"learning_rate": 1e-4, "anchor_coef": 1.0},
+    },
+    "now_anchor0.1": {"freeze_memory": True, "ppo": {"learning_rate": 1e-4, "anchor_coef": 0.1}},
     "combined": {
         "freeze_memory": True,
         "ppo": {
@@ -101,6 +120,10 @@ def main() -> None:
             "final_sr": report["final"]["success_rate"],
             "final_stage_progress": report["final"]["stage_progress"],
             "final_hr": report["final"]["hr"],
+            "train_success": [
+                (t["step"], t["episodes_ended"], t["train_success_rate"])
+                for t in report["reward_terms"]
+            ],
             "seconds": round(time.perf_counter() - t0, 1),
         }
         rows.append(row)

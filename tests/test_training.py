@@ -11,7 +11,7 @@ import torch as th
 
 from evovla_sb3.algos import DualValuePPO
 from evovla_sb3.data.stats import load_task_stats
-from evovla_sb3.evaluation.checkpoint import wilson
+from evovla_sb3.evaluation.checkpoint import paired_sign_test, wilson
 from evovla_sb3.policies import EvoVLAPolicy
 from evovla_sb3.rewards.compact import load_default_evaluator
 from evovla_sb3.stages.pipeline import load_shipped_dictionary
@@ -26,7 +26,12 @@ from evovla_sb3.training.bundle import (
 )
 from evovla_sb3.training.config import ConfigError, TrainConfig, config_from_dict, load_config
 from evovla_sb3.training.envs import make_venv, shaping_config_for, shaping_of
-from evovla_sb3.training.report import new_history, reward_balance_warnings, sample_efficiency
+from evovla_sb3.training.report import (
+    build_report,
+    new_history,
+    reward_balance_warnings,
+    sample_efficiency,
+)
 
 
 @pytest.mark.parametrize(
@@ -77,6 +82,32 @@ def test_wilson_interval_by_hand():
     # p = 0.8, z = 1.96: centre (0.8 + 0.19208) / 1.38416, half 1.96 sqrt(0.016 + 0.0009604)/1.38416
     assert lo == pytest.approx(0.4902, abs=1e-4) and hi == pytest.approx(0.9433, abs=1e-4)
     assert wilson(0, 5)[0] == 0.0 and wilson(5, 5)[1] == 1.0
+
+
+def test_paired_sign_test_counts_discordant_episodes_only():
+    before = [True] * 10 + [False] * 40
+    after = [True] * 7 + [False] * 3 + [True] * 11 + [False] * 29  # lost 3, gained 11
+    result = paired_sign_test(before, after)
+    assert (result["gained"], result["lost"], result["episodes"]) == (11, 3, 50)
+    # two-sided exact binomial: 2 * P(X <= 3), X ~ Bin(14, 1/2) = 2 * 470 / 16384
+    assert result["p_value"] == pytest.approx(940 / 16384)
+    assert paired_sign_test([True, False], [True, False])["p_value"] == 1.0
+    with pytest.raises(ValueError, match="equal lengths"):
+        paired_sign_test([True], [True, False])
+
+
+def test_report_pairs_final_with_bc_only_only_on_the_same_seeds():
+    def evaluation(successes, seed=1_000_000):
+        return {"successes": successes, "episodes": len(successes), "seed": seed,
+                "success_rate": sum(successes) / len(successes)}  # fmt: skip
+
+    history = new_history()
+    history["bc"]["bc_only"] = evaluation([False, False, True])
+    config = {"task": "stack", "baseline": "evovla", "ablations": []}
+    report = build_report(history, evaluation([True, True, True]), config, 64, {})
+    assert report["final_vs_bc_only"] == {"episodes": 3, "gained": 2, "lost": 0, "p_value": 0.5}
+    other_seeds = build_report(history, evaluation([True] * 3, seed=7), config, 64, {})
+    assert other_seeds["final_vs_bc_only"] is None
 
 
 def test_reward_balance_warns_only_while_one_term_dominates_tenfold():

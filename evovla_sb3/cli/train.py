@@ -57,6 +57,16 @@ def _table(report: dict) -> Table:
         ("final SR (95% CI)", f"{final['success_rate']:.1%} [{lo:.1%}, {hi:.1%}]"),
         ("final HR", "undefined (no score above theta)" if hr is None else f"{hr:.1%}"),
         ("BC-only SR", "-" if bc is None else f"{bc['success_rate']:.1%}"),
+    ]
+    paired = report.get("final_vs_bc_only")
+    if paired is not None:
+        rows.append(
+            (
+                "final vs BC-only (same seeds)",
+                f"+{paired['gained']} / -{paired['lost']} episodes, p = {paired['p_value']:.2g}",
+            )
+        )
+    rows += [
         ("steps to 50% SR", eff["text"]),
     ]
     rows += [(f"time: {k}", f"{v:.1f} s") for k, v in report["wall_time_s"].items()]

@@ -25,7 +25,14 @@ import numpy as np
 from evovla_sb3.errors import EvoVLAError
 from evovla_sb3.rewards.hallucination import HallucinationMeter
 
-__all__ = ["CheckpointEvalError", "PolicyEval", "evaluate_bundle", "evaluate_model", "wilson"]
+__all__ = [
+    "CheckpointEvalError",
+    "PolicyEval",
+    "evaluate_bundle",
+    "evaluate_model",
+    "paired_sign_test",
+    "wilson",
+]
 
 #: held-out evaluation seeds start here (+ the run's seed): apart from demos and training envs
 EVAL_SEED_OFFSET = 1_000_000
@@ -48,6 +55,26 @@ def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
     centre = (p + z * z / (2 * n)) / den
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
     return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def paired_sign_test(before: list[bool], after: list[bool]) -> dict:
+    """Two policies' outcomes on the same episodes (same seeds, same order): episodes gained
+    and lost, and the exact two-sided sign test (McNemar's exact test) of "no change".
+
+    Only discordant episodes count: closed-loop outcomes are chaotic per episode, so a paired
+    count is what tells a real change from the ~+-7 points two equally good policies differ
+    by on 50 seeds.
+
+    >>> paired_sign_test([0, 0, 1, 0], [1, 1, 1, 0])
+    {'episodes': 4, 'gained': 2, 'lost': 0, 'p_value': 0.5}
+    """
+    if len(before) != len(after):
+        raise ValueError(f"paired outcomes need equal lengths, got {len(before)} and {len(after)}")
+    gained = sum(1 for b, a in zip(before, after, strict=True) if a and not b)
+    lost = sum(1 for b, a in zip(before, after, strict=True) if b and not a)
+    n, k = gained + lost, min(gained, lost)
+    p = min(1.0, 2 * sum(math.comb(n, i) for i in range(k + 1)) / 2**n) if n else 1.0
+    return {"episodes": len(before), "gained": gained, "lost": lost, "p_value": p}
 
 
 @dataclass

@@ -471,6 +471,10 @@ def run_training(
             if init_bundle is not None:
                 start = init_bundle.load_model(device=config.device)
                 run.model.policy.load_state_dict(start.policy.state_dict())
+                if not clones(config):  # BC sets it after cloning; here the bundle is the clone
+                    from evovla_sb3.training.bc import set_log_std
+
+                    set_log_std(run.model.policy, config.bc_log_std)
                 # the shaping's world models and memory as the clone was trained beside them
                 # (the memory's tokens are policy inputs)
                 # (BundleError when the bundle's shaping has other world models or memory)

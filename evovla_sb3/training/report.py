@@ -20,7 +20,7 @@ import json
 import math
 from pathlib import Path
 
-from evovla_sb3.evaluation.checkpoint import wilson
+from evovla_sb3.evaluation.checkpoint import paired_sign_test, wilson
 from evovla_sb3.fileio import atomic_write_text
 
 __all__ = [
@@ -165,6 +165,7 @@ def build_report(history: dict, final: dict, config: dict, step: int, extra: dic
             "executor": final.get("executor", "first"),
         },
         "bc_only": bc_only,
+        "final_vs_bc_only": _paired(history.get("bc", {}).get("bc_only"), final),
         "sample_efficiency": sample_efficiency(history["evals"], step),
         "learning_curve": _curve(history["evals"], final, step),
         "reward_terms": history["rollouts"],
@@ -176,6 +177,18 @@ def build_report(history: dict, final: dict, config: dict, step: int, extra: dic
         "config": config,
         **extra,
     }
+
+
+def _paired(bc_only: dict | None, final: dict) -> dict | None:
+    """Final vs BC-only episode by episode when both ran the same held-out seeds (the default:
+    ``bc_eval_episodes == eval_episodes``); None otherwise."""
+    if bc_only is None or "successes" not in bc_only or "successes" not in final:
+        return None
+    if bc_only.get("seed") != final.get("seed"):  # episode i runs seed + i
+        return None
+    if len(bc_only["successes"]) != len(final["successes"]):
+        return None
+    return paired_sign_test(bc_only["successes"], final["successes"])
 
 
 def _curve(evals: list[dict], final: dict, step: int) -> list[dict]:
