@@ -331,6 +331,55 @@ def test_ray_backend_runs_a_two_trial_grid(tmp_path, fake, clone):
     assert any((tmp_path / "study" / "ray").iterdir())  # Ray's own storage stays in the study
 
 
+def test_ray_backend_joins_a_running_cluster_with_address(tmp_path, fake, clone):
+    """`--address`: the trials run on a Ray cluster started apart from this process (a head
+    node on this machine, as `ray start --head` on a cluster's first machine)."""
+    pytest.importorskip("ray")
+    import shutil
+    import socket
+    import tempfile
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    # Ray's unix sockets live under --temp-dir: keep it short (paths are limited to 107 bytes)
+    ray_tmp = Path(tempfile.mkdtemp(prefix="ray", dir="/tmp"))
+    ray_cli = Path(sys.executable).with_name("ray")
+    head = subprocess.Popen(
+        [str(ray_cli), "start", "--head", "--block", f"--port={port}", "--num-cpus=2",
+         "--include-dashboard=false", f"--temp-dir={ray_tmp}", "--disable-usage-stats"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 60
+        while True:  # the head takes a few seconds to listen
+            assert head.poll() is None, "ray start --head exited"
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=1).close()
+                break
+            except OSError:
+                assert time.monotonic() < deadline, "the Ray head did not listen within 60 s"
+                time.sleep(0.5)
+        command, log = fake
+        spec = write_spec(tmp_path / "s.json", methods={"bc_ppo": {"baseline": "bc_ppo"}})
+        summary = run_study(
+            spec,
+            tmp_path / "study",
+            tmp_path / "results",
+            repo=clone,
+            backend="ray",
+            address=f"127.0.0.1:{port}",
+            max_concurrent=2,
+            trial_command=command,
+        )
+        assert summary["failed"] == [] and summary["started"] == 2 and len(launches(log)) == 2
+        assert any(ray_tmp.glob("session_*"))  # the cluster we started ran them
+    finally:
+        os.killpg(head.pid, signal.SIGKILL)  # SIGTERM drains for 30 s
+        head.wait(timeout=60)
+        shutil.rmtree(ray_tmp, ignore_errors=True)
+
+
 def test_ray_backend_without_ray_is_a_one_line_error(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)  # as if not installed: import raises
     spec = write_spec(tmp_path / "s.json")
@@ -390,6 +439,11 @@ def test_aggregation_matches_hand_computed_values(tmp_path):
     assert [r["text"] for r in steps["per_seed"]] == ["200", "> 300", "100"]
     assert steps["reached"] == 2 and steps["median"] == "200"
     assert block["methods"]["b"]["steps_to_start_plus_10"]["median"] == "> 300"
+    # steps to 50% SR (the paper's): seed 0 started at 50%, so it does not count; seed 1 never
+    # (> 300); seed 2 at 300 (0.6); median of 300 and inf is inf: "> 300"
+    to_half = a["steps_to_50"]
+    assert [r["text"] for r in to_half["per_seed"]] == ["> 300", "300"]
+    assert (to_half["applicable"], to_half["reached"], to_half["median"]) == (2, 1, "> 300")
     assert block["methods"]["b"]["hr"] == {"mean": pytest.approx(0.8), "n": 2}
     # IQM only with >= 5 seeds; c's start SR is its step-0 evaluation (no BC)
     assert a["iqm_final_sr"]["note"] == "n<5: not computed"

@@ -34,9 +34,17 @@ import numpy as np
 from evovla_sb3.fileio import atomic_write_text
 from evovla_sb3.study.grid import StudyError
 
-__all__ = ["aggregate", "load_results", "steps_to_gain", "summarize", "t_interval"]
+__all__ = [
+    "aggregate",
+    "load_results",
+    "steps_to_gain",
+    "steps_to_sr",
+    "summarize",
+    "t_interval",
+]
 
 GAIN_POINTS = 0.10  # "SR exceeds the start SR by 10 points"
+PAPER_TARGET_SR = 0.5  # the paper's sample efficiency: steps to 50% SR
 MIN_IQM_SEEDS = 5
 IQM_REPS = 10_000
 BOOTSTRAP_SEED = 0
@@ -111,10 +119,28 @@ def steps_to_gain(report: dict, points: float = GAIN_POINTS) -> dict[str, Any]:
     >>> steps_to_gain(r)["steps"], steps_to_gain(r, 0.2)["text"]
     (200, '> 300')
     """
+    return _steps_to(report, _start_sr(report) + points)
+
+
+def steps_to_sr(report: dict, target: float = PAPER_TARGET_SR) -> dict[str, Any] | None:
+    """The paper's sample efficiency: steps until the curve's SR reaches ``target`` (censored
+    when it never does); None for a run that started at or above it (nothing to measure).
+
+    >>> r = {"bc_only": {"success_rate": 0.2}, "steps": 300, "learning_curve": [
+    ...     {"step": 0, "success_rate": 0.2}, {"step": 100, "success_rate": 0.5}]}
+    >>> steps_to_sr(r)["steps"], steps_to_sr(r, 0.6)["text"], steps_to_sr(r, 0.1)
+    (100, '> 300', None)
+    """
+    if _start_sr(report) >= target - 1e-9:
+        return None
+    return _steps_to(report, target)
+
+
+def _steps_to(report: dict, level: float) -> dict[str, Any]:
     start = _start_sr(report)
     total = int((report.get("config") or {}).get("total_steps") or report.get("steps") or 0)
     for point in sorted(report.get("learning_curve") or [], key=lambda c: c["step"]):
-        if point["success_rate"] >= start + points - 1e-9:  # float noise of x/episodes
+        if point["success_rate"] >= level - 1e-9:  # float noise of x/episodes
             return {
                 "start_sr": start,
                 "steps": int(point["step"]),
@@ -161,6 +187,7 @@ def _method_summary(runs: dict[int, dict]) -> dict[str, Any]:
     hr = [runs[s]["final"].get("hr") for s in seeds]
     hr = [h for h in hr if h is not None]
     steps = [steps_to_gain(runs[s]) for s in seeds]
+    to_target = [r for r in (steps_to_sr(runs[s]) for s in seeds) if r is not None]
     return {
         "seeds": seeds,
         "n": len(seeds),
@@ -174,6 +201,12 @@ def _method_summary(runs: dict[int, dict]) -> dict[str, Any]:
             "per_seed": steps,
             "reached": sum(r["steps"] is not None for r in steps),
             "median": _median_steps(steps),
+        },
+        "steps_to_50": {  # only the seeds that started below 50% SR
+            "per_seed": to_target,
+            "applicable": len(to_target),
+            "reached": sum(r["steps"] is not None for r in to_target),
+            "median": _median_steps(to_target) if to_target else "n/a",
         },
         "iqm_final_sr": _iqm(np.array(final, dtype=float).reshape(-1, 1)),
     }
@@ -249,16 +282,18 @@ def to_markdown(results: dict, figures: list[str]) -> str:
         lines += [f"## {task}", ""]
         lines += [
             "| method | n | BC-only SR | final SR | final - BC-only (paired) | HR | steps to "
-            "start SR + 10 pts (median; reached) | IQM final SR |",
-            "|---|---|---|---|---|---|---|---|",
+            "start SR + 10 pts (median; reached) | steps to 50% SR (median; reached of seeds "
+            "starting below) | IQM final SR |",
+            "|---|---|---|---|---|---|---|---|---|",
         ]
         for m, s in block["methods"].items():
             hr = "n/a" if s["hr"]["mean"] is None else f"{s['hr']['mean']:.2f}"
-            st = s["steps_to_start_plus_10"]
+            st, half = s["steps_to_start_plus_10"], s["steps_to_50"]
             lines.append(
                 f"| {m} | {s['n']} | {_pm(s['bc_only_sr'])} | {_pm(s['final_sr'])} | "
                 f"{_pm(s['gain_over_bc_only'], False)} | {hr} | {st['median']}; "
-                f"{st['reached']}/{s['n']} | {_iqm_text(s['iqm_final_sr'])} |"
+                f"{st['reached']}/{s['n']} | {half['median']}; "
+                f"{half['reached']}/{half['applicable']} | {_iqm_text(s['iqm_final_sr'])} |"
             )
         if block["paired_vs_reference"]:
             lines += ["", f"Final SR minus `{ref}`'s on the same seed:", ""]
