@@ -298,6 +298,24 @@ def test_the_clone_anchor_holds_the_chunk_near_the_cloned_policy():
     assert 0 < losses[100.0] < 0.3 * losses[1e-9]
 
 
+def test_the_anchor_chunks_are_the_frozen_clones_at_each_stored_observation():
+    model = model_of(DualValuePPO, venv_of(FakeDictEnv(), FakeDictEnv()), n_steps=24,
+                     batch_size=16, anchor_coef=1.0)  # fmt: skip
+    model.set_anchor()
+    with th.no_grad():  # the policy moves after set_anchor; the anchor must not
+        for param in model.policy.parameters():
+            param.add_(0.1)
+    buffer = collect(model)
+    assert buffer.anchor.shape == (24, 2, model.policy.chunk_size * model.action_space.shape[0])
+    for step, env in ((0, 0), (13, 1), (23, 0)):  # minibatches of 16 split the 48 rows
+        obs = {k: th.as_tensor(v[step, env][None]) for k, v in buffer.observations.items()}
+        with th.no_grad():
+            expected = model.anchor_policy.predict_action_chunk(obs).reshape(-1).numpy()
+            moved = model.policy.predict_action_chunk(obs).reshape(-1).numpy()
+        np.testing.assert_allclose(buffer.anchor[step, env], expected, rtol=1e-5, atol=1e-6)
+        assert not np.allclose(buffer.anchor[step, env], moved, atol=1e-3)
+
+
 def test_set_anchor_is_a_no_op_without_the_loss_and_the_anchor_is_not_in_the_zip(tmp_path):
     model = model_of(DualValuePPO, venv_of(FakeDictEnv()), n_steps=16)
     model.set_anchor()

@@ -10,6 +10,7 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.vec_env import DummyVecEnv
 from test_policy import SMALL, FakeDictEnv
 
+from evovla_sb3.algos import DualValuePPO
 from evovla_sb3.evaluation.executors import (
     ChunkEnsemble,
     ExecutorError,
@@ -19,6 +20,7 @@ from evovla_sb3.evaluation.executors import (
 )
 from evovla_sb3.policies import EvoVLAPolicy
 from evovla_sb3.wrappers import VecTemporalEnsemble
+from evovla_sb3.wrappers.chunk import ensemble_of
 
 
 class ScriptedPolicy:
@@ -126,15 +128,26 @@ def test_the_ensemble_state_is_one_class_for_evaluation_and_ppo():
 
 
 @pytest.mark.usefixtures("one_torch_thread")
-def test_ppo_through_the_ensemble_stores_its_sample_and_executes_the_mean_of_chunks():
+@pytest.mark.parametrize("algo", [PPO, DualValuePPO])  # the wrapper's own pass / the algo's chunk
+def test_ppo_through_the_ensemble_stores_its_sample_and_executes_the_mean_of_chunks(
+    algo, monkeypatch
+):
     envs = [Recording(max_steps=6, terminate_at=None) for _ in range(2)]
     venv = DummyVecEnv([lambda e=e: e for e in envs])
-    model = PPO(EvoVLAPolicy, venv, n_steps=8, batch_size=8, n_epochs=1, seed=0, device="cpu",
+    model = algo(EvoVLAPolicy, venv, n_steps=8, batch_size=8, n_epochs=1, seed=0, device="cpu",
                 policy_kwargs={**SMALL, "chunk_size": 3})  # fmt: skip
     wrapped = VecTemporalEnsemble(venv, model.policy, decay=0.0)
     model.set_env(wrapped)
+    assert ensemble_of(model.env, model.policy) is wrapped
+    passes = []
+    chunk_pass = model.policy.predict_action_chunk
+    counted = lambda o: passes.append(1) or chunk_pass(o)  # noqa: E731
+    monkeypatch.setattr(model.policy, "predict_action_chunk", counted)
     _, callback = model._setup_learn(10_000, None)
     assert model.collect_rollouts(model.env, callback, model.rollout_buffer, model.n_steps)
+    # DualValuePPO hands the chunk of its own forward pass over; PPO's wrapper runs one per step
+    assert len(passes) == (0 if algo is DualValuePPO else model.n_steps)
+    monkeypatch.undo()
     buf = model.rollout_buffer
     # the log-probabilities are those of the stored first actions under the Gaussian
     obs = {k: th.as_tensor(v.reshape(-1, *v.shape[2:])) for k, v in buf.observations.items()}
@@ -155,4 +168,6 @@ def test_ppo_through_the_ensemble_stores_its_sample_and_executes_the_mean_of_chu
     # an episode end (6 steps) drops the history: step 6 executes its sample alone
     np.testing.assert_allclose(executed[6], x[6], atol=1e-6)
     assert not np.allclose(executed[3], x[3])
+    with pytest.raises(ValueError, match="provide_chunk: shape"):
+        wrapped.provide_chunk(np.zeros((2, 3, 6)))
     model.learn(16)  # and PPO trains through it

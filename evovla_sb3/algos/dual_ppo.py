@@ -54,6 +54,7 @@ from evovla_sb3.algos.buffers import DictDualRolloutBuffer, DualRolloutBuffer
 from evovla_sb3.errors import EvoVLAError, InvalidConfigError
 from evovla_sb3.policies import DUAL_METHODS, EvoVLAPolicy
 from evovla_sb3.rewards.shaping import TERM_KEYS
+from evovla_sb3.wrappers.chunk import ensemble_of
 
 #: which policy parameters PPO's updates move (``trainable``): everything, or the MLPs and heads
 #: on top of the features extractor (image encoders, FiLM and fused trunk frozen)
@@ -264,6 +265,8 @@ class DualValuePPO(PPO):
         if self.use_sde:
             self.policy.reset_noise(env.num_envs)
         callback.on_rollout_start()
+        # the temporal ensemble's chunk rows come from this loop's forward pass (no second one)
+        executor = ensemble_of(env, self.policy)
         term_sums: dict[str, float] = {}
         term_counts: dict[str, int] = {}
 
@@ -272,10 +275,11 @@ class DualValuePPO(PPO):
                 self.policy.reset_noise(env.num_envs)
             with th.no_grad():
                 obs_tensor = obs_as_tensor(self._last_obs, self.device)
-                actions, values, values_i, log_probs = self.policy.forward_dual(obs_tensor)
-                anchor = None
-                if self.anchor_policy is not None:
-                    anchor = self.anchor_policy.predict_action_chunk(obs_tensor)
+                actions, values, values_i, log_probs, *chunk = self.policy.forward_dual(
+                    obs_tensor, chunk=executor is not None
+                )
+            if executor is not None:
+                executor.provide_chunk(chunk[0].cpu().numpy())
             actions = actions.cpu().numpy()
             clipped_actions = actions
             if isinstance(self.action_space, spaces.Box):
@@ -319,13 +323,14 @@ class DualValuePPO(PPO):
                 log_probs,
                 reward_intrinsic=rewards_i,
                 value_intrinsic=values_i,
-                anchor=anchor,
             )
             self._last_obs = new_obs
             self._last_episode_starts = dones
 
         with th.no_grad():
             values, values_i = self.policy.predict_values_dual(obs_as_tensor(new_obs, self.device))
+        if self.anchor_policy is not None:
+            self._anchor_rollout(rollout_buffer)
         rollout_buffer.compute_returns_and_advantage(
             last_values=values, dones=dones, last_values_intrinsic=values_i, rho=self.rho
         )
@@ -334,6 +339,25 @@ class DualValuePPO(PPO):
         callback.update_locals(locals())
         callback.on_rollout_end()
         return True
+
+    def _anchor_rollout(self, buffer) -> None:
+        """The clone anchor's chunk at every observation of the rollout, in minibatches once
+        the rollout is collected: the anchor only enters the update, and one forward per env
+        step (n_envs frames each) cost ~10x the time per frame of a minibatch forward."""
+        n = buffer.buffer_size * buffer.n_envs
+        flat = {
+            key: value.reshape(n, *value.shape[2:]) for key, value in buffer.observations.items()
+        }
+        rows = []
+        with th.no_grad():
+            for lo in range(0, n, self.batch_size):
+                batch = {
+                    key: buffer.to_torch(value[lo : lo + self.batch_size])
+                    for key, value in flat.items()
+                }
+                chunk = self.anchor_policy.predict_action_chunk(batch)
+                rows.append(chunk.reshape(chunk.shape[0], -1).cpu().numpy())
+        buffer.anchor = np.concatenate(rows).reshape(buffer.buffer_size, buffer.n_envs, -1)
 
     @staticmethod
     def _split_rewards(rewards, infos, term_sums: dict, term_counts: dict):

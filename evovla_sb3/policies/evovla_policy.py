@@ -188,13 +188,13 @@ class EvoVLAPolicy(MultiInputActorCriticPolicy):
         )
 
     # ------------------------------------------------------------------ dual critics
-    def forward_dual(
-        self, obs: PyTorchObs, deterministic: bool = False
-    ) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
+    def forward_dual(self, obs: PyTorchObs, deterministic: bool = False, chunk: bool = False):
         """``(actions, v_e, v_i, log_prob)``: SB3's ``forward`` plus V_i, in one pass.
 
         The actions, V_e and log-probabilities are those ``forward`` gives for the same weights
-        and random state (same operations, same order).
+        and random state (same operations, same order). With ``chunk=True`` the action chunk's
+        means of the same pass come fifth (as :meth:`predict_action_chunk` gives them), for
+        the temporal ensemble PPO acts through.
         """
         latent_pi, latent_vf = self._latents(obs)
         values = self.value_net(latent_vf)
@@ -202,7 +202,8 @@ class EvoVLAPolicy(MultiInputActorCriticPolicy):
         actions = distribution.get_actions(deterministic=deterministic)
         log_prob = distribution.log_prob(actions)
         actions = actions.reshape((-1, *self.action_space.shape))
-        return actions, values, self.value_net_intrinsic(latent_vf), log_prob
+        out = (actions, values, self.value_net_intrinsic(latent_vf), log_prob)
+        return (*out, self._chunk_from_latent(latent_pi)) if chunk else out
 
     def predict_values_dual(self, obs: PyTorchObs) -> tuple[th.Tensor, th.Tensor]:
         """``(v_e, v_i)``, each ``(n, 1)``; ``v_e`` equals :meth:`predict_values`."""

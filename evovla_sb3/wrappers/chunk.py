@@ -13,8 +13,10 @@ Jacobian term is the same for the old and the new policy and cancels in PPO's ra
 therefore the ratio of the first-action Gaussian that SB3 computes (docs/training.md,
 "Executors"). With the Gaussian's mean as ``x_t`` this is :class:`TemporalEnsemble` exactly.
 
-The rows ``mu_t[1..]`` come from one extra ``predict_action_chunk`` pass on the observation the
-action was chosen for (the policy's means, no gradient).
+The rows ``mu_t[1..]`` are the policy's means at the observation the action was chosen for: the
+chunk the algorithm's own forward pass computed when it hands it over (:meth:`provide_chunk`,
+as :class:`~evovla_sb3.algos.DualValuePPO` does), else one extra ``predict_action_chunk`` pass
+here (SB3's PPO).
 
 Example::
 
@@ -31,7 +33,7 @@ from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 
 from evovla_sb3.evaluation.executors import ChunkEnsemble, chunk_size_of
 
-__all__ = ["VecTemporalEnsemble"]
+__all__ = ["VecTemporalEnsemble", "ensemble_of"]
 
 
 class VecTemporalEnsemble(VecEnvWrapper):
@@ -47,29 +49,42 @@ class VecTemporalEnsemble(VecEnvWrapper):
     def __init__(self, venv: VecEnv, policy, decay: float = 0.01, horizon: int | None = None):
         super().__init__(venv)
         self.policy = policy
-        self._ensemble = ChunkEnsemble(
+        self._chunk_shape = (
             venv.num_envs,
             chunk_size_of(policy),
             int(np.prod(venv.action_space.shape)),
-            decay,
-            horizon,
         )
+        self._ensemble = ChunkEnsemble(*self._chunk_shape, decay, horizon)
         self._obs = None
+        self._provided: np.ndarray | None = None
         self._low, self._high = venv.action_space.low, venv.action_space.high
 
     def reset(self):
         self._obs = self.venv.reset()
+        self._provided = None
         self._ensemble.episode_done(np.ones(self.num_envs, bool))
         return self._obs
+
+    def provide_chunk(self, chunk) -> None:
+        """The policy's chunk means ``(n_envs, chunk_size, action_dim)`` at the current
+        observation, computed by the caller's forward pass: the next :meth:`step_async` uses
+        them instead of a second pass (on Stack at 64 px that pass was ~12% of PPO's time)."""
+        chunk = np.asarray(chunk, np.float32)
+        if chunk.shape != self._chunk_shape:
+            raise ValueError(f"provide_chunk: shape {chunk.shape}, expected {self._chunk_shape}")
+        self._provided = chunk
 
     def step_async(self, actions: np.ndarray) -> None:
         if self._obs is None:
             raise RuntimeError("VecTemporalEnsemble.step_async before reset(): reset the VecEnv")
-        training = self.policy.training
-        self.policy.set_training_mode(False)
-        with th.no_grad():
-            chunk = self.policy.predict_action_chunk(self._obs).cpu().numpy()
-        self.policy.set_training_mode(training)
+        if self._provided is not None:
+            chunk, self._provided = self._provided.copy(), None
+        else:
+            training = self.policy.training
+            self.policy.set_training_mode(False)
+            with th.no_grad():
+                chunk = self.policy.predict_action_chunk(self._obs).cpu().numpy()
+            self.policy.set_training_mode(training)
         chunk[:, 0] = np.asarray(actions, np.float32).reshape(chunk[:, 0].shape)
         executed = np.clip(self._ensemble.push(chunk), self._low, self._high)
         self.venv.step_async(executed)
@@ -79,3 +94,13 @@ class VecTemporalEnsemble(VecEnvWrapper):
         self._ensemble.episode_done(dones)
         self._obs = obs
         return obs, rewards, dones, infos
+
+
+def ensemble_of(venv, policy) -> VecTemporalEnsemble | None:
+    """The :class:`VecTemporalEnsemble` executing ``policy``'s chunks in ``venv``'s wrapper
+    chain (SB3 may wrap it further, e.g. in ``VecTransposeImage``), or None."""
+    while venv is not None:
+        if isinstance(venv, VecTemporalEnsemble):
+            return venv if venv.policy is policy else None
+        venv = getattr(venv, "venv", None)
+    return None
