@@ -309,24 +309,23 @@ def test_trials_import_the_pinned_worktree_and_commits_are_guarded(tmp_path, fak
 
 
 # ------------------------------------------------------------------------------ ray
-def test_ray_backend_runs_a_two_trial_grid(tmp_path, fake, clone):
-    ray = pytest.importorskip("ray")
+def two_ray_trials(tmp_path: Path, fake, clone: Path, **kw) -> dict:
+    """A two-seed, one-method study on the ray backend with the fake trial command."""
     command, log = fake
     spec = write_spec(tmp_path / "s.json", methods={"bc_ppo": {"baseline": "bc_ppo"}})
+    summary = run_study(spec, tmp_path / "study", tmp_path / "results", repo=clone,
+                        backend="ray", max_concurrent=2, trial_command=command, **kw)  # fmt: skip
+    assert summary["failed"] == [] and summary["started"] == 2 and len(launches(log)) == 2
+    return summary
+
+
+def test_ray_backend_runs_a_two_trial_grid(tmp_path, fake, clone):
+    ray = pytest.importorskip("ray")
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
-        summary = run_study(
-            spec,
-            tmp_path / "study",
-            tmp_path / "results",
-            repo=clone,
-            backend="ray",
-            max_concurrent=2,
-            trial_command=command,
-        )
+        summary = two_ray_trials(tmp_path, fake, clone)
     finally:
         ray.shutdown()
-    assert summary["failed"] == [] and summary["started"] == 2 and len(launches(log)) == 2
     assert summary["results"]["tasks"]["stack"]["methods"]["bc_ppo"]["n"] == 2
     assert any((tmp_path / "study" / "ray").iterdir())  # Ray's own storage stays in the study
 
@@ -360,19 +359,7 @@ def test_ray_backend_joins_a_running_cluster_with_address(tmp_path, fake, clone)
             except OSError:
                 assert time.monotonic() < deadline, "the Ray head did not listen within 60 s"
                 time.sleep(0.5)
-        command, log = fake
-        spec = write_spec(tmp_path / "s.json", methods={"bc_ppo": {"baseline": "bc_ppo"}})
-        summary = run_study(
-            spec,
-            tmp_path / "study",
-            tmp_path / "results",
-            repo=clone,
-            backend="ray",
-            address=f"127.0.0.1:{port}",
-            max_concurrent=2,
-            trial_command=command,
-        )
-        assert summary["failed"] == [] and summary["started"] == 2 and len(launches(log)) == 2
+        two_ray_trials(tmp_path, fake, clone, address=f"127.0.0.1:{port}")
         assert any(ray_tmp.glob("session_*"))  # the cluster we started ran them
     finally:
         os.killpg(head.pid, signal.SIGKILL)  # SIGTERM drains for 30 s
