@@ -400,6 +400,9 @@ def test_aggregation_matches_hand_computed_values(tmp_path):
     }
     for seed, final in enumerate([0.0, 0.1, 0.2, 0.3, 0.9]):
         reports[("c", seed)] = _report(None, final, [(0, 0.0), (300, final)])
+    # episode-level pairs of two of a's runs (evovla train's final_vs_bc_only)
+    reports[("a", 0)]["final_vs_bc_only"] = {"episodes": 10, "gained": 3, "lost": 1}
+    reports[("a", 2)]["final_vs_bc_only"] = {"episodes": 10, "gained": 4, "lost": 0}
     for (method, seed), report in reports.items():
         path = tmp_path / "stack" / method / f"seed{seed}.json"
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -426,6 +429,10 @@ def test_aggregation_matches_hand_computed_values(tmp_path):
     assert [r["text"] for r in steps["per_seed"]] == ["200", "> 300", "100"]
     assert steps["reached"] == 2 and steps["median"] == "200"
     assert block["methods"]["b"]["steps_to_start_plus_10"]["median"] == "> 300"
+    # pooled over a's two paired runs: +7 / -1, two-sided exact p = 2 * 9 / 256
+    assert a["episodes_vs_bc_only"] == {"runs": 2, "gained": 7, "lost": 1,
+                                        "p_value": pytest.approx(18 / 256)}  # fmt: skip
+    assert block["methods"]["b"]["episodes_vs_bc_only"]["runs"] == 0
     # steps to 50% SR (the paper's): seed 0 started at 50%, so it does not count; seed 1 never
     # (> 300); seed 2 at 300 (0.6); median of 300 and inf is inf: "> 300"
     to_half = a["steps_to_50"]
@@ -446,7 +453,8 @@ def test_aggregation_matches_hand_computed_values(tmp_path):
     aggregate(tmp_path, reference="b")
     assert (tmp_path / "results.json").read_bytes() == first  # seeded bootstrap
     md = (tmp_path / "results.md").read_text()
-    assert "| a | 3 |" in md and "n<5: not computed" in md and "learning_curves_stack.png" in md
+    assert "| a | 3 |" in md and "n<5: not computed" in md and "+7 / -1; p = 0.07" in md
+    assert "learning_curves_stack.png" in md
     for name in out["figures"]:
         assert (tmp_path / name).stat().st_size > 1000
     assert t_interval([0.5])["ci95"] is None

@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from evovla_sb3.evaluation.checkpoint import paired_sign_test
 from evovla_sb3.fileio import atomic_write_text
 from evovla_sb3.study.grid import StudyError
 
@@ -188,6 +189,7 @@ def _method_summary(runs: dict[int, dict]) -> dict[str, Any]:
     hr = [h for h in hr if h is not None]
     steps = [steps_to_gain(runs[s]) for s in seeds]
     to_target = [r for r in (steps_to_sr(runs[s]) for s in seeds) if r is not None]
+    pairs = [runs[s]["final_vs_bc_only"] for s in seeds if runs[s].get("final_vs_bc_only")]
     return {
         "seeds": seeds,
         "n": len(seeds),
@@ -202,6 +204,7 @@ def _method_summary(runs: dict[int, dict]) -> dict[str, Any]:
             "reached": sum(r["steps"] is not None for r in steps),
             "median": _median_steps(steps),
         },
+        "episodes_vs_bc_only": _pooled_sign_test(pairs),
         "steps_to_50": {  # only the seeds that started below 50% SR
             "per_seed": to_target,
             "applicable": len(to_target),
@@ -210,6 +213,15 @@ def _method_summary(runs: dict[int, dict]) -> dict[str, Any]:
         },
         "iqm_final_sr": _iqm(np.array(final, dtype=float).reshape(-1, 1)),
     }
+
+
+def _pooled_sign_test(pairs: list[dict]) -> dict[str, Any]:
+    """Episodes PPO gained and lost against the same run's clone, summed over seeds, and the
+    exact sign test of the sums (each run's final and BC-only evaluations share their seeds)."""
+    gained = sum(p["gained"] for p in pairs)
+    lost = sum(p["lost"] for p in pairs)
+    outcomes = paired_sign_test([False] * gained + [True] * lost, [True] * gained + [False] * lost)
+    return {"runs": len(pairs), "gained": gained, "lost": lost, "p_value": outcomes["p_value"]}
 
 
 def summarize(meta: dict, reports: dict, reference: str | None = None) -> dict[str, Any]:
@@ -283,17 +295,22 @@ def to_markdown(results: dict, figures: list[str]) -> str:
         lines += [
             "| method | n | BC-only SR | final SR | final - BC-only (paired) | HR | steps to "
             "start SR + 10 pts (median; reached) | steps to 50% SR (median; reached of seeds "
-            "starting below) | IQM final SR |",
-            "|---|---|---|---|---|---|---|---|---|",
+            "starting below) | episodes gained / lost vs BC-only (all seeds; sign test) | "
+            "IQM final SR |",
+            "|---|---|---|---|---|---|---|---|---|---|",
         ]
         for m, s in block["methods"].items():
             hr = "n/a" if s["hr"]["mean"] is None else f"{s['hr']['mean']:.2f}"
-            st, half = s["steps_to_start_plus_10"], s["steps_to_50"]
+            st, half, ep = s["steps_to_start_plus_10"], s["steps_to_50"], s["episodes_vs_bc_only"]
+            episodes = (
+                f"+{ep['gained']} / -{ep['lost']}; p = {ep['p_value']:.2g}" if ep["runs"] else "n/a"
+            )
             lines.append(
                 f"| {m} | {s['n']} | {_pm(s['bc_only_sr'])} | {_pm(s['final_sr'])} | "
                 f"{_pm(s['gain_over_bc_only'], False)} | {hr} | {st['median']}; "
                 f"{st['reached']}/{s['n']} | {half['median']}; "
-                f"{half['reached']}/{half['applicable']} | {_iqm_text(s['iqm_final_sr'])} |"
+                f"{half['reached']}/{half['applicable']} | {episodes} | "
+                f"{_iqm_text(s['iqm_final_sr'])} |"
             )
         if block["paired_vs_reference"]:
             lines += ["", f"Final SR minus `{ref}`'s on the same seed:", ""]
