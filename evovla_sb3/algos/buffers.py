@@ -90,7 +90,7 @@ class _DualMixin:
         self.returns_intrinsic = np.zeros(shape, dtype=np.float32)
         self.advantages_extrinsic = np.zeros(shape, dtype=np.float32)
         self.advantages_intrinsic = np.zeros(shape, dtype=np.float32)
-        self.anchor = np.zeros((*shape, 0), dtype=np.float32)  # sized by the first add
+        self.anchor = np.zeros((*shape, 0), dtype=np.float32)  # DualValuePPO._anchor_rollout
         super().reset()
 
     def add(  # type: ignore[override]
@@ -103,12 +103,11 @@ class _DualMixin:
         log_prob: th.Tensor,
         reward_intrinsic: np.ndarray | None = None,
         value_intrinsic: th.Tensor | None = None,
-        anchor: th.Tensor | None = None,
     ) -> None:
         """SB3's ``add`` (``reward`` is r_e, ``value`` V_e) plus this step's r_i and V_i.
 
-        ``reward_intrinsic`` / ``value_intrinsic`` default to zeros (plain PPO data);
-        ``anchor`` ``(n_envs, ...)`` is the clone anchor's action chunk, stored flattened.
+        ``reward_intrinsic`` / ``value_intrinsic`` default to zeros (plain PPO data). The clone
+        anchor's chunks (``anchor``) are filled for the whole rollout once it is collected.
         """
         pos = self.pos  # super().add advances it
         super().add(obs, action, reward, episode_start, value, log_prob)
@@ -116,11 +115,6 @@ class _DualMixin:
             self.rewards_intrinsic[pos] = np.asarray(reward_intrinsic)
         if value_intrinsic is not None:
             self.values_intrinsic[pos] = value_intrinsic.clone().cpu().numpy().flatten()
-        if anchor is not None:
-            row = anchor.detach().cpu().numpy().reshape(self.n_envs, -1)
-            if self.anchor.shape[-1] != row.shape[-1]:
-                self.anchor = np.zeros((self.buffer_size, self.n_envs, row.shape[-1]), np.float32)
-            self.anchor[pos] = row
 
     def compute_returns_and_advantage(  # type: ignore[override]
         self,

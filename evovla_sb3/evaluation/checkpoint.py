@@ -31,6 +31,7 @@ __all__ = [
     "evaluate_bundle",
     "evaluate_model",
     "paired_sign_test",
+    "sign_test_p",
     "wilson",
 ]
 
@@ -72,9 +73,18 @@ def paired_sign_test(before: list[bool], after: list[bool]) -> dict:
         raise ValueError(f"paired outcomes need equal lengths, got {len(before)} and {len(after)}")
     gained = sum(1 for b, a in zip(before, after, strict=True) if a and not b)
     lost = sum(1 for b, a in zip(before, after, strict=True) if b and not a)
+    return {"episodes": len(before), "gained": gained, "lost": lost,
+            "p_value": sign_test_p(gained, lost)}  # fmt: skip
+
+
+def sign_test_p(gained: int, lost: int) -> float:
+    """Exact two-sided sign test p value of ``gained`` vs ``lost`` discordant outcomes.
+
+    >>> sign_test_p(7, 1)
+    0.0703125
+    """
     n, k = gained + lost, min(gained, lost)
-    p = min(1.0, 2 * sum(math.comb(n, i) for i in range(k + 1)) / 2**n) if n else 1.0
-    return {"episodes": len(before), "gained": gained, "lost": lost, "p_value": p}
+    return min(1.0, 2 * sum(math.comb(n, i) for i in range(k + 1)) / 2**n) if n else 1.0
 
 
 @dataclass

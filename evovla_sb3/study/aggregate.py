@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from evovla_sb3.evaluation.checkpoint import paired_sign_test
+from evovla_sb3.evaluation.checkpoint import sign_test_p
 from evovla_sb3.fileio import atomic_write_text
 from evovla_sb3.study.grid import StudyError
 
@@ -220,8 +220,8 @@ def _pooled_sign_test(pairs: list[dict]) -> dict[str, Any]:
     exact sign test of the sums (each run's final and BC-only evaluations share their seeds)."""
     gained = sum(p["gained"] for p in pairs)
     lost = sum(p["lost"] for p in pairs)
-    outcomes = paired_sign_test([False] * gained + [True] * lost, [True] * gained + [False] * lost)
-    return {"runs": len(pairs), "gained": gained, "lost": lost, "p_value": outcomes["p_value"]}
+    p_value = sign_test_p(gained, lost)
+    return {"runs": len(pairs), "gained": gained, "lost": lost, "p_value": p_value}
 
 
 def summarize(meta: dict, reports: dict, reference: str | None = None) -> dict[str, Any]:
