@@ -294,6 +294,13 @@ def test_trials_import_the_pinned_worktree_and_commits_are_guarded(tmp_path, fak
     moved = study(tmp_path, spec, command, clone, commit="HEAD~1", repin=True)
     assert moved["commit"] != head and moved["started"] == 1
     assert json.loads((code / ".." / "study.json").read_text())["commit"] == moved["commit"]
+    # continued from the results folder alone (another checkout, HEAD elsewhere): its pin holds
+    elsewhere = study(tmp_path, spec, command, clone, tag="elsewhere", results="a")
+    assert elsewhere["commit"] == moved["commit"] != head
+    assert elsewhere["skipped"] == 1 and elsewhere["started"] == 0
+    with pytest.raises(StudyError, match="holds results of study 'toy'"):
+        other = write_spec(tmp_path / "other.json", name="other", seeds=[0])
+        study(tmp_path, other, command, clone, tag="other", results="a")
 
     # a dirty tree is refused for a new study unless --allow-dirty (which pins HEAD)
     readme = clone / "README.md"

@@ -110,6 +110,14 @@ def run_study(
         record = runner.read_json(study_dir / "study.json")
         if record and record.get("name") != spec.name:
             raise StudyError(f"{study_dir} holds study {record.get('name')!r}, not {spec.name!r}")
+        if not record:
+            # continued on another machine or checkout: the results folder carries the pin
+            record = runner.read_json(results_dir / "study.json")
+            if record and record.get("name") != spec.name:
+                raise StudyError(
+                    f"{results_dir} holds results of study {record.get('name')!r}, not "
+                    f"{spec.name!r}; pass --results with this study's folder"
+                )
         root = runner.repo_root(repo)
         recorded = record.get("commit") if record else None
         sha, dirty = runner.pin_commit(root, commit, recorded, allow_dirty, repin, console)
