@@ -25,6 +25,8 @@ import json  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
+from evovla_sb3.evaluation.checkpoint import paired_sign_test  # noqa: E402
+from evovla_sb3.training.bundle import load_bundle  # noqa: E402
 from evovla_sb3.training.config import config_from_dict  # noqa: E402
 from evovla_sb3.training.pipeline import run_training  # noqa: E402
 
@@ -70,6 +72,12 @@ VARIANTS = {
         "ppo": {"learning_rate": 1e-4, "anchor_coef": 1.0},
     },
     "now_anchor0.1": {"freeze_memory": True, "ppo": {"learning_rate": 1e-4, "anchor_coef": 0.1}},
+    # advantages not normalized per minibatch: a rollout without reward steps as small as its
+    # advantages instead of as far as one with a success
+    "now_rawadv": {
+        "freeze_memory": True,
+        "ppo": {"learning_rate": 1e-4, "anchor_coef": 1.0, "normalize_advantage": False},
+    },
     "combined": {
         "freeze_memory": True,
         "ppo": {
@@ -95,7 +103,13 @@ def main() -> None:
     args = parser.parse_args()
     # the measured lever defaults are switched off here, so each variant states what it adds
     base_ppo = {"anchor_coef": 0.0, "critic_warmup_steps": 0, "trainable": "all"}
+    # the clone's own method and seed: its evaluation seeds are the variants' (paired)
+    clone = load_bundle(args.init).config
     base = {
+        "baseline": clone.baseline,
+        "ablations": list(clone.ablations),
+        "seed": clone.seed,
+        "hr_evaluator": clone.hr_evaluator,
         "total_steps": args.steps,
         "bc_epochs": 0,
         "dagger_rounds": 0,
@@ -112,6 +126,8 @@ def main() -> None:
         ppo = {**base_ppo, **overrides.get("ppo", {})}
         config = config_from_dict({**base, **overrides, "ppo": ppo})
         report = run_training(config, args.runs / name, cache=args.cache, init_from=args.init)
+        history = load_bundle(args.runs / name / "final").history
+        initial, final = history["evals"][0], history["final"]
         row = {
             "variant": name,
             "overrides": VARIANTS[name],
@@ -120,6 +136,10 @@ def main() -> None:
             "final_sr": report["final"]["success_rate"],
             "final_stage_progress": report["final"]["stage_progress"],
             "final_hr": report["final"]["hr"],
+            # the same seeds: step 0's evaluation is the clone's
+            "vs_initial": paired_sign_test(initial["successes"], final["successes"])
+            if initial["episodes"] == final["episodes"]
+            else None,
             "train_success": [
                 (t["step"], t["episodes_ended"], t["train_success_rate"])
                 for t in report["reward_terms"]

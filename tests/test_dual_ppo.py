@@ -365,3 +365,19 @@ def test_during_the_critic_warm_up_only_the_critics_move():
 def test_bad_fine_tuning_settings_are_refused(kwargs, match):
     with pytest.raises(InvalidConfigError, match=match):
         model_of(DualValuePPO, venv_of(FakeDictEnv()), **kwargs)
+
+
+@pytest.mark.parametrize("normalize", [True, False])
+def test_normalize_advantage_decides_the_policy_loss_scale(normalize):
+    # one minibatch, one epoch: before the step the ratio is 1, so the policy loss is -mean(A)
+    # of the advantages it used (normalized ones have mean 0; raw ones keep the reward's scale)
+    model = model_of(DualValuePPO, venv_of(FakeDictEnv(reward_e=2.0, reward_i=0.5)), n_steps=16,
+                     batch_size=16, normalize_advantage=normalize)  # fmt: skip
+    buffer = collect(model)
+    raw = float(buffer.advantages.mean())
+    model.train()
+    loss = model.logger.name_to_value["train/policy_gradient_loss"]
+    if normalize:
+        assert abs(loss) < 1e-6 and abs(raw) > 0.1
+    else:
+        assert loss == pytest.approx(-raw, rel=1e-5)

@@ -52,6 +52,7 @@ from evovla_sb3.training.report import (
         ({"dagger_beta": 1.5}, r"dagger_beta = 1.5 is out of range: must be in \[0, 1\]"),
         ({"dagger_episodes": 0}, r"dagger_episodes = 0 is out of range: must be >= 1"),
         ({"bc_lr": 0}, r"bc_lr = 0 is out of range"),
+        ({"ppo": {"normalize_advantage": 1}}, "ppo.normalize_advantage = 1 must be true or"),
     ],
 )
 def test_config_errors_name_the_file_and_key(tmp_path, data, match):

@@ -70,6 +70,11 @@ class PPOSettings:
             learn from the policy's own rollouts, int >= 0 (0: none).
         trainable: which policy parameters PPO moves: ``"all"`` (the paper) or ``"heads"``
             (the features extractor stays as BC left it).
+        normalize_advantage: whether each minibatch's advantages are scaled to zero mean and
+            unit variance, bool (SB3's default, true). Normalized, a rollout without any reward
+            (most of them, for a sparse task at a few episodes per rollout) moves the policy as
+            far as one with a success, along its critic's noise; unnormalized, its step is as
+            small as its advantages (docs/training.md).
     """
 
     learning_rate: float = 1e-4
@@ -86,6 +91,7 @@ class PPOSettings:
     anchor_coef: float = 1.0
     critic_warmup_steps: int = 0
     trainable: str = "all"
+    normalize_advantage: bool = True
 
 
 # (low, high, low inclusive, high inclusive) for each numeric field
@@ -319,6 +325,10 @@ def _ppo(data: Any, source: str | None) -> PPOSettings:
                 raise ConfigError(
                     f"{_where(source, name)} = {value!r}; choose one of {', '.join(TRAINABLE)}"
                 )
+            out[key] = value
+        elif key == "normalize_advantage":
+            if not isinstance(value, bool):
+                raise ConfigError(f"{_where(source, name)} = {value!r} must be true or false")
             out[key] = value
         else:
             out[key] = _check_real(value, name, _PPO_RANGES[key], source)
