@@ -89,20 +89,15 @@ def main() -> None:
     report = json.loads((args.run / "report.json").read_text())
     start = load_bundle(args.run / "checkpoints" / "step_00000000")
     final = load_bundle(args.run / "final")
-    w0 = start.load_model().policy.state_dict()
+    model = start.load_model()
+    # named_parameters lists the shared features extractor once (the state dict holds it three
+    # times); log_std moves too, but a deterministic evaluation does not read it
+    params = {k: v for k, v in model.policy.named_parameters() if k != "log_std"}
+    w0 = {k: v.detach().clone() for k, v in params.items()}
     w1 = final.load_model().policy.state_dict()
-    # log_std moves too, but a deterministic evaluation does not read it
-    # the shared features extractor is in the state dict three times (features_extractor,
-    # pi_ and vf_features_extractor): one name per tensor, so that it moves once
-    seen, names = set(), []
-    for k, v in start.load_model().policy.named_parameters():
-        if id(v) not in seen and k != "log_std":
-            seen.add(id(v))
-            names.append(k)
-    delta = {k: w1[k] - w0[k] for k in names}
-    norms = {k: float(v.norm()) for k, v in delta.items()}
-    total = sum(v**2 for v in norms.values()) ** 0.5
-    rel = total / sum(float(w0[k].norm()) ** 2 for k in delta) ** 0.5
+    delta = {k: w1[k] - w0[k] for k in params}
+    total = sum(float(v.norm()) ** 2 for v in delta.values()) ** 0.5
+    rel = total / sum(float(v.norm()) ** 2 for v in w0.values()) ** 0.5
     bc = report["bc_only"]
     # the held-out seeds of the run's BC-only and final evaluations (pipeline.eval_seed)
     seed, episodes = report["config"]["seed"] + EVAL_SEED_OFFSET, bc["episodes"]
@@ -121,16 +116,11 @@ def main() -> None:
                 t0 = time.perf_counter()
                 path = Path(tmp) / f"{name}_{s}"
                 shutil.copytree(start.path, path)
-                model = start.load_model()
-                # aliases of a moved tensor get its new value (they are the same tensor)
-                moved = {k: w0[k] + s * d[k] for k in d}
-                for k in w0:
-                    for prefix in ("pi_", "vf_"):
-                        if k.startswith(prefix) and k[len(prefix) :] in moved:
-                            moved[k] = moved[k[len(prefix) :]]
-                model.policy.load_state_dict({**w0, **moved})
+                with th.no_grad():  # in place: the extractor's aliases are the same tensors
+                    for k, param in params.items():
+                        param.copy_(w0[k] + s * d[k])
                 model.save(path / "model.zip")
-                out, result = evaluate_bundle(path, start.task, episodes, seed)
+                _, result = evaluate_bundle(path, start.task, episodes, seed)
                 if clone is None:
                     clone = result.successes
                 pair = paired_sign_test(clone, result.successes)

@@ -73,8 +73,8 @@ class PPOSettings:
         normalize_advantage: whether each minibatch's advantages are scaled to zero mean and
             unit variance, bool (SB3's default, true). Normalized, a rollout without any reward
             (most of them, for a sparse task at a few episodes per rollout) moves the policy as
-            far as one with a success, along its critic's noise; unnormalized, its step is as
-            small as its advantages (docs/training.md).
+            far as one with a success; false keeps the advantages' size, measured no better
+            than true from four Stack clones (docs/training.md).
     """
 
     learning_rate: float = 1e-4
@@ -292,6 +292,12 @@ def _check_int(value, key, low, high, source):
     return int(value)
 
 
+def _check_bool(value, key, source) -> bool:
+    if not isinstance(value, bool):
+        raise ConfigError(f"{_where(source, key)} = {value!r} must be true or false")
+    return value
+
+
 def _check_real(value, key, spec, source):
     low, high, low_in, high_in = spec
     if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
@@ -327,9 +333,7 @@ def _ppo(data: Any, source: str | None) -> PPOSettings:
                 )
             out[key] = value
         elif key == "normalize_advantage":
-            if not isinstance(value, bool):
-                raise ConfigError(f"{_where(source, name)} = {value!r} must be true or false")
-            out[key] = value
+            out[key] = _check_bool(value, name, source)
         else:
             out[key] = _check_real(value, name, _PPO_RANGES[key], source)
     return PPOSettings(**out)
@@ -356,9 +360,7 @@ def config_from_dict(data: dict, source: str | None = None) -> TrainConfig:
         elif key == "policy_velocities" and value is None:
             out[key] = None
         elif key in ("privileged", "policy_velocities", "freeze_memory"):
-            if not isinstance(value, bool):
-                raise ConfigError(f"{_where(source, key)} = {value!r} must be true or false")
-            out[key] = value
+            out[key] = _check_bool(value, key, source)
         elif key == "ppo":
             out[key] = _ppo(value, source)
         elif key == "task":
