@@ -19,8 +19,8 @@ def read_mapping(path: str | Path, error: type[Exception], what: str) -> dict:
     if path.suffix == ".toml":
         try:
             import tomllib
-        except ImportError as exc:  # Python 3.10
-            raise error(f"{path}: TOML files need Python 3.11+; use JSON") from exc
+        except ImportError:  # Python 3.10: the same parser, installed with the core
+            import tomli as tomllib
         parse, failure = tomllib.loads, tomllib.TOMLDecodeError
     elif path.suffix == ".json":
         parse, failure = json.loads, json.JSONDecodeError

@@ -52,6 +52,14 @@ SKIP = {
     "python3 -m venv .venv && . .venv/bin/activate && pip install -e .[dev]": (
         "creates a virtual environment and installs from the package index"
     ),
+    "pip install evovla-sb3": (
+        "installs from the package index; docs/install.md has the measured fresh-venv installs"
+    ),
+    "pip install evovla-sb3[all]": "installs from the package index (docs/install.md)",
+    "pip install -e .[dev]": "installs this clone with every extra (what the tests run in)",
+    "pip install torch --index-url https://download.pytorch.org/whl/cpu": (
+        "downloads a CPU torch from PyTorch's index, which this machine cannot reach"
+    ),
     "pytest": "the whole fast test suite, this module included",
     "pytest -m slow": "the slow test suite (50-seed expert sweeps), this module included",
     "evovla train": (

@@ -24,6 +24,7 @@ from conftest import TINY_TRAIN
 from typer.testing import CliRunner
 
 from evovla_sb3.cli import app
+from evovla_sb3.extras import MissingExtraError
 from evovla_sb3.study import StudyError, expand, load_spec, run_study
 from evovla_sb3.study import aggregate as aggregate_module
 from evovla_sb3.study.aggregate import aggregate, steps_to_gain, t_interval
@@ -377,7 +378,7 @@ def test_ray_backend_joins_a_running_cluster_with_address(tmp_path, fake, clone)
 def test_ray_backend_without_ray_is_a_one_line_error(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)  # as if not installed: import raises
     spec = write_spec(tmp_path / "s.json")
-    with pytest.raises(StudyError, match=r'pip install "ray\[tune\]"'):
+    with pytest.raises(MissingExtraError, match=r'pip install "evovla-sb3\[ray\]"'):
         run_study(spec, tmp_path / "study", tmp_path / "results", backend="ray")
     assert not (tmp_path / "study").exists()  # refused before anything was made
 

@@ -374,7 +374,6 @@ def test_velocity_setting_compares_by_its_effect_in_bundle_shapes():
 @pytest.mark.parametrize("path", sorted((Path(__file__).parents[1] / "configs").glob("*.toml")))
 def test_shipped_configs_are_valid_train_configs(path):
     """The recipes in configs/ load as TrainConfigs (an unknown key or bad value fails here)."""
-    pytest.importorskip("tomllib")
     from evovla_sb3.configfile import read_mapping
 
     data = read_mapping(path, ValueError, "config file")

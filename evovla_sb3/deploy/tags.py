@@ -41,6 +41,7 @@ from typing import Any
 import numpy as np
 
 from evovla_sb3.errors import EvoVLAError
+from evovla_sb3.extras import require
 
 __all__ = [
     "TAG_FAMILY",
@@ -333,9 +334,8 @@ class AprilTagPoseEstimator:
         self._tag_obj = {t.tag_id: invert(t.object_from_tag()) for t in config.tags}
 
     def _make_detector(self):
-        from pupil_apriltags import Detector
-
-        detector = Detector(
+        apriltags = require("pupil_apriltags", extra="deploy", feature="AprilTag detection")
+        detector = apriltags.Detector(
             families=self.config.family, nthreads=self.threads, quad_decimate=self.decimate
         )
         weakref.finalize(self, _free_detector, detector)

@@ -63,12 +63,10 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-import robosuite
 from gymnasium import spaces
-from robosuite import macros
-from robosuite.wrappers import GymWrapper
 
 from evovla_sb3.errors import InvalidConfigError
+from evovla_sb3.extras import require
 from evovla_sb3.rewards.pose import quat_mul
 from evovla_sb3.wrappers.providers import (
     MissingImageError,
@@ -77,6 +75,11 @@ from evovla_sb3.wrappers.providers import (
     Pose,
     PoseProvider,
 )
+
+# the [robosuite] extra; the check names the pip install when it is missing
+robosuite = require("robosuite", extra="robosuite", feature="the robosuite Lift integration")
+from robosuite import macros  # noqa: E402
+from robosuite.wrappers import GymWrapper  # noqa: E402
 
 __all__ = [
     "LIFT_CAMERAS",

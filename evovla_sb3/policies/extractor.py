@@ -36,6 +36,7 @@ from torch import nn
 
 from evovla_sb3.envs.base import PROPRIO_LAYOUT
 from evovla_sb3.errors import EvoVLAError, InvalidConfigError
+from evovla_sb3.extras import require
 
 __all__ = [
     "BACKBONES",
@@ -120,9 +121,8 @@ def resnet18(in_channels: int, hw: tuple[int, int], out_dim: int) -> nn.Module:
     BatchNorm is replaced by GroupNorm: SB3 collects rollouts in eval mode and trains in train
     mode, and BatchNorm's two modes would make the first PPO ratio differ from 1.
     """
-    from torchvision.models import resnet18 as tv_resnet18
-
-    net = tv_resnet18(weights=None, norm_layer=lambda c: nn.GroupNorm(32, c))
+    models = require("torchvision.models", extra="vision", feature="the resnet18 backbone")
+    net = models.resnet18(weights=None, norm_layer=lambda c: nn.GroupNorm(32, c))
     if in_channels != 3:
         net.conv1 = nn.Conv2d(in_channels, 64, 7, stride=2, padding=3, bias=False)
     net.fc = nn.Linear(net.fc.in_features, out_dim)

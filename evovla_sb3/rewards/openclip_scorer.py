@@ -34,6 +34,7 @@ import torch
 import torch.nn.functional as F
 
 from evovla_sb3.errors import EvoVLAError, InvalidConfigError
+from evovla_sb3.extras import require
 from evovla_sb3.rewards.scorer import ImageTextScorer, ScorerCheckpointError
 
 __all__ = ["OfflineWeightsError", "OpenCLIPScorer", "UnknownOpenCLIPModelError", "PRECISIONS"]
@@ -53,9 +54,7 @@ def _open_clip():
     """Import open_clip lazily (it takes seconds), with the Hugging Face hub switched offline."""
     # Works only before huggingface_hub's import; our own cache lookup never connects anyway.
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
-    import open_clip
-
-    return open_clip
+    return require("open_clip", extra="openclip", feature="OpenCLIPScorer")
 
 
 def _cached_tag_file(cfg: dict, cache_dir: str | None) -> tuple[str | None, str]:

@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 from evovla_sb3.errors import EvoVLAError
+from evovla_sb3.extras import require
 from evovla_sb3.stages.dictionary import StageDictionary, StageDictionaryError, from_json
 from evovla_sb3.stages.qc import check_dictionary
 
@@ -124,8 +125,7 @@ def make_client():
             "the gemini backend needs an API key: set GEMINI_API_KEY or GOOGLE_API_KEY, or use "
             "--backend offline (the default, which needs no key and no network)"
         )
-    from google import genai
-
+    genai = require("google.genai", extra="gemini", feature="the gemini stage backend")
     return genai.Client(api_key=key)
 
 

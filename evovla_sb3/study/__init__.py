@@ -15,6 +15,7 @@ import os
 from pathlib import Path
 from typing import Any
 
+from evovla_sb3.extras import require
 from evovla_sb3.study.grid import StudyError, StudySpec, Trial, config_hash, expand, load_spec
 
 __all__ = [
@@ -98,11 +99,8 @@ def run_study(
     if backend not in ("ray", "local"):
         raise StudyError(f"--backend {backend!r}; choose ray or local")
     if backend == "ray":
-        try:
-            import ray  # noqa: F401
-            from ray import tune  # noqa: F401
-        except ImportError as err:
-            raise StudyError('the ray backend needs Ray Tune: pip install "ray[tune]"') from err
+        # refused before the study folder is made
+        require("ray.tune", extra="ray", feature="the ray backend (--backend local needs none)")
     # cache_root of the training pipeline, without importing it; absolute so that every trial
     # (and every Ray worker) shares one cache
     cache = Path(cache or os.environ.get("EVOVLA_CACHE") or Path.home() / ".cache" / "evovla")

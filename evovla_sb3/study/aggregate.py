@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from evovla_sb3.evaluation.checkpoint import sign_test_p
+from evovla_sb3.extras import MissingExtraError, require
 from evovla_sb3.fileio import atomic_write_text
 from evovla_sb3.study.grid import StudyError
 
@@ -165,8 +166,11 @@ def _iqm(scores: np.ndarray) -> dict[str, Any]:
     """IQM of ``scores`` (runs x tasks) with rliable's stratified-bootstrap 95% interval."""
     if scores.shape[0] < MIN_IQM_SEEDS:
         return {"iqm": None, "ci95": None, "note": f"n<{MIN_IQM_SEEDS}: not computed"}
-    from rliable import library as rly
-    from rliable import metrics
+    try:
+        rly = require("rliable.library", extra="study", feature="the IQM column")
+        metrics = require("rliable.metrics", extra="study", feature="the IQM column")
+    except MissingExtraError as err:  # the rest of the aggregate needs no rliable
+        return {"iqm": None, "ci95": None, "note": f"not computed: {err}"}
 
     with warnings.catch_warnings():  # arch deprecates the random_state that rliable passes
         warnings.simplefilter("ignore", FutureWarning)

@@ -39,6 +39,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+from evovla_sb3.extras import require
 from evovla_sb3.fileio import atomic_write_text
 from evovla_sb3.study.grid import StudyError, Trial, config_hash
 
@@ -396,11 +397,9 @@ def _tune_trainable(config: dict) -> None:
 
 
 def _run_ray(pending, study_dir, console, address, cpus_per_trial, max_concurrent) -> None:
-    try:
-        import ray
-        from ray import tune
-    except ImportError as err:
-        raise StudyError('the ray backend needs Ray Tune: pip install "ray[tune]"') from err
+    tune = require("ray.tune", extra="ray", feature="evovla compare's ray backend")
+    import ray
+
     if not pending:
         return
     started = not ray.is_initialized()
