@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import pytest
 import torch as th
@@ -96,7 +94,7 @@ def test_replay_chunks_use_the_active_tasks_normalization(task):
 def tiny_shaping():
     dictionary = load_shipped_dictionary("stack")
     cfg = ShapingConfig()
-    cfg = dataclasses.replace(cfg, poe=dataclasses.replace(cfg.poe, action_dim=7))
+    cfg = cfg.replace(poe=cfg.poe.replace(action_dim=7))
     return EvoVLAShaping(TinyScorer(), dictionary, 1, cfg, task_class("stack").instruction)
 
 

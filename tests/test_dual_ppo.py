@@ -156,6 +156,7 @@ def test_each_critic_learns_its_own_return():
         venv_of(*envs),
         n_steps=32,
         batch_size=64,
+        n_epochs=10,  # SB3's; the critics fit their returns within learn(4096)
         gamma=gamma,
         learning_rate=1e-3,
         seed=0,
@@ -239,7 +240,6 @@ class RecordInfos(BaseCallback):
 
 
 def test_trains_on_the_real_shaping_stack():
-    import dataclasses
 
     from tiny_scorer import TinyScorer
 
@@ -249,8 +249,8 @@ def test_trains_on_the_real_shaping_stack():
     from evovla_sb3.wrappers import VecEvoVLAReward
 
     cfg = ShapingConfig()
-    cfg.poe = dataclasses.replace(cfg.poe, width=32, batch_size=16, replay_size=256)
-    cfg.memory = dataclasses.replace(cfg.memory, dim=16, length=8, top_k=2, gru_hidden=16)
+    cfg.poe = cfg.poe.replace(width=32, batch_size=16, replay_size=256)
+    cfg.memory = cfg.memory.replace(dim=16, length=8, top_k=2, gru_hidden=16)
     venv = VecEvoVLAReward(
         DummyVecEnv(
             [lambda: make_env("stack", obs_mode="pixels", image_size=16, max_episode_steps=5)] * 2
@@ -317,7 +317,7 @@ def test_the_anchor_chunks_are_the_frozen_clones_at_each_stored_observation():
 
 
 def test_set_anchor_is_a_no_op_without_the_loss_and_the_anchor_is_not_in_the_zip(tmp_path):
-    model = model_of(DualValuePPO, venv_of(FakeDictEnv()), n_steps=16)
+    model = model_of(DualValuePPO, venv_of(FakeDictEnv()), n_steps=16, anchor_coef=0.0)
     model.set_anchor()
     assert model.anchor_policy is None and collect(model).anchor.shape[-1] == 0
     model = model_of(DualValuePPO, venv_of(FakeDictEnv()), n_steps=16, anchor_coef=0.5)

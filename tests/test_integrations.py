@@ -7,8 +7,6 @@ tests share two module-scoped envs.
 
 from __future__ import annotations
 
-import dataclasses
-
 import gymnasium as gym
 import mujoco
 import numpy as np
@@ -56,8 +54,8 @@ LIFT_HORIZON = 40
 
 def small_config(rho: float = 0.6) -> ShapingConfig:
     cfg = ShapingConfig(rho=rho)
-    cfg.poe = dataclasses.replace(cfg.poe, **SMALL_POE)
-    cfg.memory = dataclasses.replace(cfg.memory, **SMALL_MEM)
+    cfg.poe = cfg.poe.replace(**SMALL_POE)
+    cfg.memory = cfg.memory.replace(**SMALL_MEM)
     return cfg
 
 

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -11,6 +9,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 from tiny_scorer import TinyScorer
 
 from evovla_sb3.envs import make_env
+from evovla_sb3.errors import InvalidConfigError
 from evovla_sb3.rewards.sar import StageCountMismatchError, StageTracker
 from evovla_sb3.rewards.shaping import INTRINSIC_TERMS, TERM_KEYS, ShapingConfig
 from evovla_sb3.rewards.terms import StageTerm
@@ -33,9 +32,9 @@ SMALL_MEM = {"dim": 16, "length": 8, "top_k": 2, "gru_hidden": 16}
 def small_config(*ablations, **overrides) -> ShapingConfig:
     cfg = ShapingConfig.ablation(*ablations, **overrides)
     if cfg.poe is not None:
-        cfg.poe = dataclasses.replace(cfg.poe, **SMALL_POE)
+        cfg.poe = cfg.poe.replace(**SMALL_POE)
     if cfg.memory is not None:
-        cfg.memory = dataclasses.replace(cfg.memory, **SMALL_MEM)
+        cfg.memory = cfg.memory.replace(**SMALL_MEM)
     return cfg
 
 
@@ -192,9 +191,9 @@ def test_shaping_config_round_trips_and_rejects_unknown_keys():
     cfg = small_config("no_hard_negatives")
     again = ShapingConfig.from_dict(cfg.to_dict())
     assert again == cfg
-    with pytest.raises(Exception, match="unknown shaping config key"):
+    with pytest.raises(InvalidConfigError, match=r"shaping config: unknown key\(s\) \['gamma'\]"):
         ShapingConfig.from_dict({"rho": 0.6, "gamma": 0.9})
-    with pytest.raises(Exception, match="unknown sar config key"):
+    with pytest.raises(InvalidConfigError, match=r"sar: unknown key\(s\) \['temperature'\]"):
         ShapingConfig.from_dict({"sar": {"temperature": 0.1}})
     with pytest.raises(Exception, match="rho"):
         ShapingConfig(rho=-1.0)

@@ -51,14 +51,14 @@ from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 from torch.nn import functional as F
 
 from evovla_sb3.algos.buffers import DictDualRolloutBuffer, DualRolloutBuffer
+from evovla_sb3.algos.settings import TRAINABLE, PPOSettings
 from evovla_sb3.errors import EvoVLAError, InvalidConfigError
 from evovla_sb3.policies import DUAL_METHODS, EvoVLAPolicy
 from evovla_sb3.rewards.shaping import TERM_KEYS
 from evovla_sb3.wrappers.chunk import ensemble_of
 
-#: which policy parameters PPO's updates move (``trainable``): everything, or the MLPs and heads
-#: on top of the features extractor (image encoders, FiLM and fused trunk frozen)
-TRAINABLE = ("all", "heads")
+#: one default per setting: a hand-built DualValuePPO trains with a config's PPO values
+_DEFAULTS = PPOSettings()
 
 __all__ = [
     "TRAINABLE",
@@ -102,11 +102,12 @@ class DualValuePPO(PPO):
             advantage.
         vf_coef_intrinsic: weight of V_i's value loss, >= 0 (default: ``vf_coef``).
         learning_rate, n_steps, batch_size, n_epochs, gamma, gae_lambda, clip_range, ent_coef,
-            vf_coef, max_grad_norm: as SB3 PPO, with the paper's defaults (lr 3e-4, batch 256,
-            gamma 0.995, lambda 0.95, clip 0.2, entropy 0.01, max grad norm 0.5); ``n_steps``
-            (2048) and ``n_epochs`` (10) keep SB3's.
-        anchor_coef: weight of the clone anchor loss (module doc), finite >= 0 (0: none, SB3's
-            loss); it acts once :meth:`set_anchor` has frozen the policy to anchor to.
+            vf_coef, max_grad_norm, normalize_advantage: as SB3 PPO; the defaults are
+            :class:`~evovla_sb3.algos.settings.PPOSettings`' (a config's ``[ppo]`` table: lr
+            1e-4, 128 steps, batch 256, 4 epochs, gamma 0.995, lambda 0.95, clip 0.2, entropy
+            0.01, max grad norm 0.5), which document each range and why.
+        anchor_coef: weight of the clone anchor loss (module doc), finite >= 0 (0: SB3's loss;
+            default 1); it acts only once :meth:`set_anchor` has frozen the policy to anchor to.
         critic_warmup_steps: environment steps (all envs) during which only the critics learn,
             int >= 0 (0: from the first update, SB3's behaviour).
         trainable: ``"all"`` (SB3's behaviour) or ``"heads"``: which policy parameters the
@@ -127,47 +128,39 @@ class DualValuePPO(PPO):
         policy: str | type[BasePolicy],
         env,
         *,
-        rho: float = 0.6,
+        rho: float = _DEFAULTS.rho,
         vf_coef_intrinsic: float | None = None,
-        learning_rate: float | Schedule = 3e-4,
-        n_steps: int = 2048,
-        batch_size: int = 256,
-        n_epochs: int = 10,
-        gamma: float = 0.995,
-        gae_lambda: float = 0.95,
-        clip_range: float | Schedule = 0.2,
-        ent_coef: float = 0.01,
-        vf_coef: float = 0.5,
-        max_grad_norm: float = 0.5,
-        anchor_coef: float = 0.0,
-        critic_warmup_steps: int = 0,
-        trainable: str = "all",
+        learning_rate: float | Schedule = _DEFAULTS.learning_rate,
+        n_steps: int = _DEFAULTS.n_steps,
+        batch_size: int = _DEFAULTS.batch_size,
+        n_epochs: int = _DEFAULTS.n_epochs,
+        gamma: float = _DEFAULTS.gamma,
+        gae_lambda: float = _DEFAULTS.gae_lambda,
+        clip_range: float | Schedule = _DEFAULTS.clip_range,
+        ent_coef: float = _DEFAULTS.ent_coef,
+        vf_coef: float = _DEFAULTS.vf_coef,
+        max_grad_norm: float = _DEFAULTS.max_grad_norm,
+        anchor_coef: float = _DEFAULTS.anchor_coef,
+        critic_warmup_steps: int = _DEFAULTS.critic_warmup_steps,
+        trainable: str = _DEFAULTS.trainable,
+        normalize_advantage: bool = _DEFAULTS.normalize_advantage,
         **kwargs: Any,
     ) -> None:
-        if not isinstance(anchor_coef, numbers.Real) or not 0 <= anchor_coef < math.inf:
-            raise InvalidConfigError(f"anchor_coef={anchor_coef!r}: must be finite >= 0")
-        if (
-            isinstance(critic_warmup_steps, bool)
-            or not isinstance(critic_warmup_steps, numbers.Integral)
-            or critic_warmup_steps < 0
-        ):
-            raise InvalidConfigError(
-                f"critic_warmup_steps={critic_warmup_steps!r}: must be an int >= 0"
-            )
-        if trainable not in TRAINABLE:
-            raise InvalidConfigError(
-                f"trainable={trainable!r}: choose one of {', '.join(TRAINABLE)}"
-            )
-        self.anchor_coef = float(anchor_coef)
-        self.critic_warmup_steps = int(critic_warmup_steps)
-        self.trainable = trainable
+        # DualValuePPO's own settings, checked by their one definition (PPOSettings)
+        own = PPOSettings(
+            rho=rho,
+            anchor_coef=anchor_coef,
+            critic_warmup_steps=critic_warmup_steps,
+            trainable=trainable,
+        )
+        self.anchor_coef = own.anchor_coef
+        self.critic_warmup_steps = own.critic_warmup_steps
+        self.trainable = own.trainable
         self.anchor_policy = None
-        if isinstance(rho, bool) or not isinstance(rho, numbers.Real) or not 0 <= rho <= 1:
-            raise InvalidConfigError(f"DualValuePPO rho={rho!r}: must be in [0, 1] (paper: 0.6)")
         coef = vf_coef if vf_coef_intrinsic is None else vf_coef_intrinsic
         if not isinstance(coef, numbers.Real) or not 0 <= coef < math.inf:
             raise InvalidConfigError(f"vf_coef_intrinsic={coef!r}: must be finite >= 0")
-        self.rho = float(rho)
+        self.rho = own.rho
         self.vf_coef_intrinsic = float(coef)
         super().__init__(
             policy,
@@ -182,6 +175,7 @@ class DualValuePPO(PPO):
             ent_coef=ent_coef,
             vf_coef=vf_coef,
             max_grad_norm=max_grad_norm,
+            normalize_advantage=normalize_advantage,
             **kwargs,
         )
 

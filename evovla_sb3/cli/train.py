@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from enum import Enum
 from pathlib import Path
@@ -14,7 +13,13 @@ from rich.table import Table
 
 from evovla_sb3.envs import TASKS
 from evovla_sb3.errors import EvoVLAError
-from evovla_sb3.training.config import BASELINES, TrainConfig, config_from_dict, load_config
+from evovla_sb3.training.config import (
+    BASELINES,
+    TrainConfig,
+    apply_overrides,
+    config_from_dict,
+    load_config,
+)
 
 TaskName = Enum("TaskName", {name: name for name in TASKS}, type=str)
 BaselineName = Enum("BaselineName", {name: name for name in BASELINES}, type=str)
@@ -27,21 +32,27 @@ def build_config(
     seed: int | None,
     baseline: str | None,
     ablations: list[str] | None,
+    overrides: list[str] | None = None,
 ) -> TrainConfig:
-    """The run's config: the file's (or the defaults), then the flags on top, all validated."""
+    """The run's config: the file's (or the defaults), then the flags, then each ``--set
+    KEY=VALUE`` on top, all validated together."""
     data = (
         load_config(config_file).to_dict() if config_file is not None else TrainConfig().to_dict()
     )
-    overrides = {
+    flags = {
         "task": task,
         "total_steps": total_steps,
         "seed": seed,
         "baseline": baseline,
         "ablations": list(ablations) if ablations else None,
     }
-    data.update({k: v for k, v in overrides.items() if v is not None})
-    source = f"{config_file} + command-line flags" if config_file is not None else "flags"
-    return config_from_dict(data, source)
+    data.update({k: v for k, v in flags.items() if v is not None})
+    sources = [str(config_file)] if config_file is not None else []
+    if any(v is not None for v in flags.values()):
+        sources.append("command-line flags")
+    if overrides:
+        sources.append("--set")
+    return config_from_dict(apply_overrides(data, overrides or ()), " + ".join(sources) or None)
 
 
 def _table(report: dict) -> Table:
@@ -104,6 +115,21 @@ def train_command(
     json_out: Annotated[
         bool, typer.Option("--json", help="Print one JSON line with the report's figures last.")
     ] = False,
+    overrides: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--set",
+            metavar="KEY=VALUE",
+            help="Override any config field (repeatable; dotted for [ppo]: ppo.learning_rate=3e-4;"
+            " values as JSON, else a string).",
+        ),
+    ] = None,
+    print_config: Annotated[
+        bool,
+        typer.Option(
+            "--print-config", help="Print the resolved config as JSON (a valid --config) and exit."
+        ),
+    ] = False,
 ) -> None:
     """Train a policy: demos, stage dictionary, evaluator (cached), BC warm start, PPO, report.
 
@@ -123,7 +149,11 @@ def train_command(
             seed,
             None if baseline is None else baseline.value,
             ablation,
+            overrides,
         )
+        if print_config:
+            typer.echo(json.dumps(cfg.to_dict(), indent=1))
+            raise typer.Exit(0)
         validate_run(cfg, out, resume)  # everything, before any work
     except EvoVLAError as err:
         console.print(f"error: {err}", markup=False, highlight=False, soft_wrap=True)
@@ -144,6 +174,6 @@ def train_command(
             out=str(out),
             final_bundle=report["final_bundle"],
             wall_time_s=report["wall_time_s"],
-            config=dataclasses.asdict(cfg),
+            config=cfg.to_dict(),
         )
         typer.echo(json.dumps(result))

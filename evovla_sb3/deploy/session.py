@@ -17,7 +17,6 @@ the demonstrations come from the scripted expert; on a real robot pass teleopera
 
 from __future__ import annotations
 
-import dataclasses
 import importlib
 import time
 from dataclasses import dataclass, field
@@ -115,7 +114,7 @@ def finetune_config(
     from evovla_sb3.training.config import TrainConfig, config_from_dict
 
     theirs = bundle.config.to_dict()
-    data = dataclasses.asdict(base or TrainConfig())
+    data = (base or TrainConfig()).to_dict()
     data.update({key: theirs[key] for key in POLICY_FIELDS})
     # no DAgger: a robot has no scripted expert to label what the policy visits
     data.update(

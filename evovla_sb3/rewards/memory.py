@@ -81,15 +81,17 @@ import copy
 import math
 import numbers
 from concurrent.futures import Future
-from dataclasses import asdict, dataclass
+from typing import Annotated
 
 import numpy as np
 import torch
 import torch.nn.functional as F
+from pydantic import Field, model_validator
 from torch import nn
 
 from evovla_sb3.errors import EvoVLAError, InvalidConfigError
 from evovla_sb3.rewards.threads import REWARD_THREADS, worker
+from evovla_sb3.settings import Settings
 
 __all__ = ["LongHorizonMemory", "MemoryConfig", "MemoryInputError", "sinusoidal_encoding"]
 
@@ -98,8 +100,10 @@ class MemoryInputError(EvoVLAError, ValueError):
     """A latent, reward or mask of the wrong shape, or holding NaN or infinite values."""
 
 
-@dataclass
-class MemoryConfig:
+_NONNEGATIVE = Field(ge=0, allow_inf_nan=False)
+
+
+class MemoryConfig(Settings):
     """LHM hyperparameters (paper Table 7 where it gives them); validated on construction.
 
     Attributes:
@@ -122,47 +126,27 @@ class MemoryConfig:
             target, finite >= 0 (default 0.05 for the SAR window sum; module doc).
     """
 
-    length: int = 16
-    dim: int = 128
-    top_k: int = 4
-    input_dim: int = 512
-    lr: float = 1e-3
-    gru_hidden: int = 128
-    write_rate: float = 1.0
-    w_usage: float = 1.0
-    w_recency: float = 1.0
-    w_redundancy: float = 1.0
-    bptt_steps: int = 8
-    progress_epsilon: float = 0.05
+    length: Annotated[int, Field(ge=1)] = 16
+    dim: Annotated[int, Field(ge=2)] = 128
+    top_k: Annotated[int, Field(ge=1)] = 4
+    input_dim: Annotated[int, Field(ge=1)] = 512
+    lr: Annotated[float, Field(gt=0, allow_inf_nan=False)] = 1e-3
+    gru_hidden: Annotated[int, Field(ge=1)] = 128
+    # 0 disables write-back
+    write_rate: Annotated[float, Field(ge=0, le=1)] = 1.0
+    w_usage: Annotated[float, _NONNEGATIVE] = 1.0
+    w_recency: Annotated[float, _NONNEGATIVE] = 1.0
+    w_redundancy: Annotated[float, _NONNEGATIVE] = 1.0
+    bptt_steps: Annotated[int, Field(ge=1)] = 8
+    progress_epsilon: Annotated[float, _NONNEGATIVE] = 0.05
 
-    def __post_init__(self) -> None:
-        def bad(name: str, rule: str) -> InvalidConfigError:
-            v = getattr(self, name)
-            return InvalidConfigError(f"MemoryConfig.{name}={v!r}: must be {rule}")
-
-        for name, low in (
-            ("length", 1),
-            ("dim", 2),
-            ("input_dim", 1),
-            ("gru_hidden", 1),
-            ("bptt_steps", 1),
-        ):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < low:
-                raise bad(name, f"an int >= {low}")
-        v = self.top_k
-        if isinstance(v, bool) or not isinstance(v, numbers.Integral) or not 1 <= v <= self.length:
-            raise bad("top_k", f"an int in [1, length={self.length}]")
-        v = self.lr
-        if isinstance(v, bool) or not isinstance(v, numbers.Real) or not 0 < v < math.inf:
-            raise bad("lr", "a finite number > 0")
-        v = self.write_rate
-        if isinstance(v, bool) or not isinstance(v, numbers.Real) or not 0 <= v <= 1:
-            raise bad("write_rate", "a number in [0, 1]")
-        for name in ("w_usage", "w_recency", "w_redundancy", "progress_epsilon"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, numbers.Real) or not 0 <= v < math.inf:
-                raise bad(name, "a finite number >= 0")
+    @model_validator(mode="after")
+    def _top_k_within_length(self) -> MemoryConfig:
+        if self.top_k > self.length:
+            raise ValueError(
+                f"top_k = {self.top_k} is out of range: must be in [1, length = {self.length}]"
+            )
+        return self
 
 
 def sinusoidal_encoding(age: torch.Tensor, dim: int, max_period: float = 10000.0) -> torch.Tensor:
@@ -465,7 +449,7 @@ class LongHorizonMemory(nn.Module):
         """
         self.wait()
         return {
-            "config": asdict(self.config),
+            "config": self.config.to_dict(),
             "n_envs": self.n_envs,
             "module": copy.deepcopy(super().state_dict(*args, **kwargs)),
             "optimizer": copy.deepcopy(self.optimizer.state_dict()),
@@ -474,10 +458,10 @@ class LongHorizonMemory(nn.Module):
     def load_state_dict(self, state: dict, strict: bool = True, assign: bool = False):
         """Restore :meth:`state_dict` output; config and ``n_envs`` must match this instance's."""
         self.wait()
-        if state.get("config") != asdict(self.config) or state.get("n_envs") != self.n_envs:
+        if state.get("config") != self.config.to_dict() or state.get("n_envs") != self.n_envs:
             raise InvalidConfigError(
                 f"checkpoint LHM config {state.get('config')} with n_envs={state.get('n_envs')} "
-                f"differs from this instance's {asdict(self.config)} with n_envs={self.n_envs}: "
+                f"differs from this instance's {self.config.to_dict()} with n_envs={self.n_envs}: "
                 "build LongHorizonMemory(state['n_envs'], MemoryConfig(**state['config']))"
             )
         result = super().load_state_dict(state["module"], strict=strict, assign=assign)

@@ -62,15 +62,17 @@ from __future__ import annotations
 import copy
 import math
 from concurrent.futures import Future
-from dataclasses import asdict, dataclass
+from typing import Annotated
 
 import numpy as np
 import torch
+from pydantic import Field
 from torch import nn
 
 from evovla_sb3.errors import InvalidConfigError
 from evovla_sb3.rewards.pose import InvalidPoseError
 from evovla_sb3.rewards.threads import REWARD_THREADS, worker
+from evovla_sb3.settings import Settings
 
 Z_DIM = 6
 A_DIM = 7
@@ -156,8 +158,11 @@ class InverseModel(_WorldModel):
         return self.net(torch.cat([z, (z_next - z) / self.delta_scale], dim=-1))
 
 
-@dataclass
-class POEConfig:
+_POSITIVE = Field(gt=0, allow_inf_nan=False)
+_NONNEGATIVE = Field(ge=0, allow_inf_nan=False)
+
+
+class POEConfig(Settings):
     """POE hyperparameters (paper Table 7 where it gives them); validated on construction.
 
     Attributes:
@@ -181,46 +186,22 @@ class POEConfig:
             OSC_POSE arms and gymnasium's Pusher).
     """
 
-    lr: float = 1e-3
-    width: int = 256
-    eta: float = 1.0
-    lambda_forward: float = 1.0
-    lambda_inverse: float = 0.1
-    replay_size: int = 4096
-    batch_size: int = 128
-    updates_per_step: int = 1
-    update_every: int = 4
-    loss_ema: float = 0.05
-    delta_scale: float = 0.05
+    lr: Annotated[float, _POSITIVE] = 1e-3
+    width: Annotated[int, Field(ge=1)] = 256
+    eta: Annotated[float, _NONNEGATIVE] = 1.0
+    lambda_forward: Annotated[float, _NONNEGATIVE] = 1.0
+    lambda_inverse: Annotated[float, _NONNEGATIVE] = 0.1
+    replay_size: Annotated[int, Field(ge=1)] = 4096
+    batch_size: Annotated[int, Field(ge=1)] = 128
+    # 0 freezes the world models
+    updates_per_step: Annotated[int, Field(ge=0)] = 1
+    update_every: Annotated[int, Field(ge=1)] = 4
+    loss_ema: Annotated[float, Field(gt=0, le=1)] = 0.05
+    delta_scale: Annotated[float, _POSITIVE] = 0.05
     normalize_reward: bool = True
-    target_scale: float = 0.1
-    norm_eps: float = 1e-12
-    action_dim: int = A_DIM
-
-    def __post_init__(self) -> None:
-        def bad(name: str, rule: str) -> InvalidConfigError:
-            return InvalidConfigError(f"POEConfig.{name}={getattr(self, name)!r}: must be {rule}")
-
-        for name in ("lr", "delta_scale", "target_scale", "norm_eps"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int | float) or not (0 < v < math.inf):
-                raise bad(name, "a finite number > 0")
-        for name in ("eta", "lambda_forward", "lambda_inverse"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int | float) or not (0 <= v < math.inf):
-                raise bad(name, "a finite number >= 0")
-        for name in ("width", "replay_size", "batch_size", "action_dim", "update_every"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise bad(name, "an int >= 1")
-        v = self.updates_per_step
-        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-            raise bad("updates_per_step", "an int >= 0 (0 freezes the world models)")
-        v = self.loss_ema
-        if isinstance(v, bool) or not isinstance(v, int | float) or not (0 < v <= 1):
-            raise bad("loss_ema", "in (0, 1]")
-        if not isinstance(self.normalize_reward, bool):
-            raise bad("normalize_reward", "True or False")
+    target_scale: Annotated[float, _POSITIVE] = 0.1
+    norm_eps: Annotated[float, _POSITIVE] = 1e-12
+    action_dim: Annotated[int, Field(ge=1)] = A_DIM
 
 
 class PoseCuriosity:
@@ -426,7 +407,7 @@ class PoseCuriosity:
         """
         self.wait()
         return {
-            "config": asdict(self.config),
+            "config": self.config.to_dict(),
             "forward_model": copy.deepcopy(self.forward_model.state_dict()),
             "inverse_model": copy.deepcopy(self.inverse_model.state_dict()),
             "optimizer": copy.deepcopy(self.optimizer.state_dict()),
@@ -447,10 +428,10 @@ class PoseCuriosity:
     def load_state_dict(self, state: dict) -> None:
         """Restore :meth:`state_dict` output; the config must match this instance's."""
         self.wait()
-        if state.get("config") != asdict(self.config):
+        if state.get("config") != self.config.to_dict():
             raise InvalidConfigError(
                 f"checkpoint POE config {state.get('config')} differs from this instance's "
-                f"{asdict(self.config)}: build PoseCuriosity(POEConfig(**state['config']))"
+                f"{self.config.to_dict()}: build PoseCuriosity(POEConfig(**state['config']))"
             )
         self.forward_model.load_state_dict(state["forward_model"])
         self.inverse_model.load_state_dict(state["inverse_model"])

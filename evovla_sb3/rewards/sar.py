@@ -72,12 +72,13 @@ from __future__ import annotations
 
 import math
 import numbers
-from dataclasses import dataclass
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
+from pydantic import Field, model_validator
 
 from evovla_sb3.errors import EvoVLAError, InvalidConfigError
+from evovla_sb3.settings import Settings
 
 __all__ = [
     "SARConfig",
@@ -97,19 +98,6 @@ class StageCountMismatchError(EvoVLAError, ValueError):
     """Scores for a number of stages other than the one the tracker was built with."""
 
 
-def _int_in(name: str, value: Any, low: int, high: int | None, fix: str) -> int:
-    """Return ``value`` as an int, or raise InvalidConfigError unless it lies in [low, high]."""
-    if (
-        isinstance(value, bool)
-        or not isinstance(value, numbers.Integral)
-        or value < low
-        or (high is not None and value > high)
-    ):
-        rule = f">= {low}" if high is None else f"in [{low}, {high}]"
-        raise InvalidConfigError(f"{name} must be an int {rule}, got {value!r}; {fix}")
-    return int(value)
-
-
 def _positive_finite(name: str, value: Any, fix: str) -> float:
     """Return ``value`` as a float, or raise InvalidConfigError unless it is finite and > 0."""
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
@@ -117,16 +105,6 @@ def _positive_finite(name: str, value: Any, fix: str) -> float:
     value = float(value)
     if not math.isfinite(value) or value <= 0.0:
         raise InvalidConfigError(f"{name} must be finite and > 0, got {value!r}; {fix}")
-    return value
-
-
-def _unit_threshold(name: str, value: Any, fix: str) -> float:
-    """Return ``value`` as a float, or raise InvalidConfigError unless it lies in [0, 1)."""
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise InvalidConfigError(f"{name} must be a real number in [0, 1), got {value!r}; {fix}")
-    value = float(value)
-    if not (0.0 <= value < 1.0):
-        raise InvalidConfigError(f"{name} must lie in [0, 1), got {value!r}; {fix}")
     return value
 
 
@@ -166,8 +144,7 @@ def stage_scores(
     return sigmoid((pos - rival) / tau)
 
 
-@dataclass
-class SARConfig:
+class SARConfig(Settings):
     """Hyperparameters of SAR smoothing and gating (paper Table 7, DESIGN sections 5 and 8).
 
     Attributes:
@@ -194,55 +171,25 @@ class SARConfig:
             no-hard-negatives ablation (``s-`` only). Used by :meth:`scores`. Default True.
     """
 
-    tau: float = 0.05
-    alpha: float = 0.05
-    window: int = 8
-    min_dwell: int = 1
-    gate_threshold: float = 0.15
-    theta: float = 0.7
-    lookahead: int = 1
+    tau: Annotated[float, Field(gt=0, allow_inf_nan=False)] = 0.05
+    # smoothing=False, not alpha=0, disables the smoothing
+    alpha: Annotated[float, Field(gt=0, le=1)] = 0.05
+    window: Annotated[int, Field(ge=1)] = 8
+    min_dwell: Annotated[int, Field(ge=1)] = 1
+    gate_threshold: Annotated[float, Field(ge=0, lt=1)] = 0.15
+    theta: Annotated[float, Field(ge=0, lt=1)] = 0.7
+    lookahead: Annotated[int, Field(ge=0)] = 1
     smoothing: bool = True
     use_hard_negatives: bool = True
 
-    def __post_init__(self) -> None:
-        """Validate every field; raise InvalidConfigError naming the value and the fix."""
-        self.tau = _positive_finite("SARConfig.tau", self.tau, "the paper uses 0.05")
-        if isinstance(self.alpha, bool) or not isinstance(self.alpha, numbers.Real):
-            raise InvalidConfigError(
-                f"SARConfig.alpha must be a real number in (0, 1], got {self.alpha!r}; "
-                f"the paper uses 0.05"
+    @model_validator(mode="after")
+    def _dwell_within_window(self) -> SARConfig:
+        if self.min_dwell > self.window:
+            raise ValueError(
+                f"min_dwell = {self.min_dwell} is out of range: must be in [1, window = "
+                f"{self.window}] (the default 1 allows one advance per step)"
             )
-        self.alpha = float(self.alpha)
-        if not (0.0 < self.alpha <= 1.0):
-            raise InvalidConfigError(
-                f"SARConfig.alpha must lie in (0, 1], got {self.alpha!r}; the paper uses 0.05 "
-                f"(use smoothing=False, not alpha=0, to disable smoothing)"
-            )
-        self.window = _int_in("SARConfig.window", self.window, 1, None, "the paper uses 8")
-        self.min_dwell = _int_in(
-            "SARConfig.min_dwell",
-            self.min_dwell,
-            1,
-            self.window,
-            "the default 1 allows one advance per step",
-        )
-        self.lookahead = _int_in(
-            "SARConfig.lookahead",
-            self.lookahead,
-            0,
-            None,
-            "the default 1 also checks the next stage, 0 only the active one",
-        )
-        self.gate_threshold = _unit_threshold(
-            "SARConfig.gate_threshold", self.gate_threshold, "the default is 0.15 (a window sum)"
-        )
-        self.theta = _unit_threshold("SARConfig.theta", self.theta, "the paper uses 0.7")
-        for name in ("smoothing", "use_hard_negatives"):
-            if not isinstance(getattr(self, name), bool | np.bool_):
-                raise InvalidConfigError(
-                    f"SARConfig.{name} must be True or False, got {getattr(self, name)!r}"
-                )
-            setattr(self, name, bool(getattr(self, name)))
+        return self
 
     def scores(self, similarity: np.ndarray) -> np.ndarray:
         """:func:`stage_scores` with this config's ``tau`` and ``use_hard_negatives``."""

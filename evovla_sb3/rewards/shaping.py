@@ -34,13 +34,13 @@ with ``evovla calibrate --no-hard-negatives`` for the full ablation), ``no_smoot
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import numbers
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from typing import Annotated
 
 import numpy as np
+from pydantic import AfterValidator, Field
 
 from evovla_sb3.errors import InvalidConfigError
 from evovla_sb3.rewards.budget import DEFAULT_BUDGET, ExplorationBudget, check_budget
@@ -49,6 +49,7 @@ from evovla_sb3.rewards.poe import POEConfig
 from evovla_sb3.rewards.sar import SARConfig
 from evovla_sb3.rewards.terms import CuriosityTerm, ProgressTerm, StageTerm, relative_pose_batch
 from evovla_sb3.rewards.threads import REWARD_THREADS, check_threads
+from evovla_sb3.settings import Settings
 
 __all__ = [
     "ABLATIONS",
@@ -102,8 +103,7 @@ def combine(r_e, r_stage, r_cur, r_prog, rho: float, r_budget=0.0) -> tuple[np.n
     return np.asarray(r_e, np.float64) + rho * intrinsic, intrinsic
 
 
-@dataclass
-class ShapingConfig:
+class ShapingConfig(Settings):
     """Everything that configures the EvoVLA reward; validated on construction.
 
     Attributes:
@@ -125,30 +125,14 @@ class ShapingConfig:
             reading; :mod:`~evovla_sb3.rewards.budget`).
     """
 
-    rho: float = 0.6
-    sar: SARConfig = field(default_factory=SARConfig)
-    poe: POEConfig | None = field(default_factory=POEConfig)
-    memory: MemoryConfig | None = field(default_factory=MemoryConfig)
+    rho: Annotated[float, AfterValidator(check_rho)] = 0.6
+    sar: SARConfig = Field(default_factory=SARConfig)
+    poe: POEConfig | None = Field(default_factory=POEConfig)
+    memory: MemoryConfig | None = Field(default_factory=MemoryConfig)
     seed: int = 0
     device: str = "cpu"
-    torch_threads: int | None = REWARD_THREADS
-    exploration_budget: float | None = DEFAULT_BUDGET
-
-    def __post_init__(self) -> None:
-        self.rho = check_rho(self.rho)
-        self.exploration_budget = check_budget(self.exploration_budget)
-        self.torch_threads = check_threads(self.torch_threads)
-        for name, cls in (("sar", SARConfig), ("poe", POEConfig), ("memory", MemoryConfig)):
-            value = getattr(self, name)
-            if value is None and name != "sar":
-                continue
-            if not isinstance(value, cls):
-                raise InvalidConfigError(
-                    f"ShapingConfig.{name} must be a {cls.__name__}"
-                    f"{'' if name == 'sar' else ' or None'}, got {type(value).__name__}"
-                )
-        if isinstance(self.seed, bool) or not isinstance(self.seed, numbers.Integral):
-            raise InvalidConfigError(f"ShapingConfig.seed={self.seed!r}: must be an int")
+    torch_threads: Annotated[int | None, AfterValidator(check_threads)] = REWARD_THREADS
+    exploration_budget: Annotated[float | None, AfterValidator(check_budget)] = DEFAULT_BUDGET
 
     @classmethod
     def ablation(cls, *names: str, **overrides) -> ShapingConfig:
@@ -165,9 +149,9 @@ class ShapingConfig:
         cfg = cls(**overrides)
         sar = cfg.sar
         if "no_hard_negatives" in names:
-            sar = dataclasses.replace(sar, use_hard_negatives=False)
+            sar = sar.replace(use_hard_negatives=False)
         if "no_smoothing" in names:
-            sar = dataclasses.replace(sar, smoothing=False)
+            sar = sar.replace(smoothing=False)
         cfg.sar = sar
         if "no_memory" in names:
             cfg.memory = None
@@ -175,51 +159,11 @@ class ShapingConfig:
             cfg.poe = None
         return cfg
 
-    def to_dict(self) -> dict:
-        """Plain-JSON form (for checkpoint bundles); :meth:`from_dict` inverts it."""
-        return {
-            "rho": float(self.rho),
-            "sar": dataclasses.asdict(self.sar),
-            "poe": None if self.poe is None else dataclasses.asdict(self.poe),
-            "memory": None if self.memory is None else dataclasses.asdict(self.memory),
-            "seed": int(self.seed),
-            "device": str(self.device),
-            "torch_threads": self.torch_threads,
-            "exploration_budget": self.exploration_budget,
-        }
-
     @classmethod
     def from_dict(cls, data: dict) -> ShapingConfig:
-        """Rebuild from :meth:`to_dict` output; unknown keys raise :class:`InvalidConfigError`."""
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise InvalidConfigError(
-                f"unknown shaping config key(s) {unknown}; valid keys: {sorted(known)}"
-            )
-
-        def sub(name, klass):
-            value = data.get(name, dataclasses.MISSING)
-            if value is dataclasses.MISSING:
-                return klass()
-            if value is None:
-                return None
-            fields = {f.name for f in dataclasses.fields(klass)}
-            bad = sorted(set(value) - fields)
-            if bad:
-                raise InvalidConfigError(
-                    f"unknown {name} config key(s) {bad}; valid keys: {sorted(fields)}"
-                )
-            return klass(**value)
-
-        scalars = ("rho", "seed", "device", "torch_threads", "exploration_budget")
-        kwargs = {k: data[k] for k in scalars if k in data}
-        return cls(
-            sar=sub("sar", SARConfig) or SARConfig(),
-            poe=sub("poe", POEConfig),
-            memory=sub("memory", MemoryConfig),
-            **kwargs,
-        )
+        """Rebuild from :meth:`to_dict` output; unknown keys or bad values raise
+        :class:`~evovla_sb3.settings.ConfigError` (an InvalidConfigError)."""
+        return cls.from_mapping(data, "shaping config")
 
 
 class EvoVLAShaping:
@@ -257,7 +201,7 @@ class EvoVLAShaping:
             )
         self.progress = None
         if cfg.memory is not None:
-            mem = dataclasses.replace(cfg.memory, input_dim=int(scorer.embed_dim))
+            mem = cfg.memory.replace(input_dim=int(scorer.embed_dim))
             self.progress = ProgressTerm(
                 self.n_envs, mem, seed=cfg.seed, device=cfg.device, threads=threads
             )

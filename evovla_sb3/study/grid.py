@@ -33,7 +33,6 @@ names the study file, the method and the key.
 from __future__ import annotations
 
 import copy
-import dataclasses
 import hashlib
 import json
 import re
@@ -229,6 +228,6 @@ def expand(spec: StudySpec, validate: bool = True) -> list[Trial]:
                         cfg = config_from_dict(trial.overrides, trial.source)
                     except ConfigError as err:
                         raise StudyError(str(err)) from err
-                    trial.config = dataclasses.asdict(cfg)
+                    trial.config = cfg.to_dict()
                 trials.append(trial)
     return trials

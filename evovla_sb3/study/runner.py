@@ -166,7 +166,7 @@ from evovla_sb3.training.config import config_from_dict
 out = {"package": evovla_sb3.__file__, "configs": [], "error": None}
 for item in json.loads(sys.stdin.read()):
     try:
-        out["configs"].append(dataclasses.asdict(config_from_dict(item["data"], item["source"])))
+        out["configs"].append(config_from_dict(item["data"], item["source"]).to_dict())
     except EvoVLAError as err:
         out["error"] = str(err)
         break

@@ -143,6 +143,9 @@ def shaping_config_for(config) -> ShapingConfig | None:
         seed=config.seed,
         device=config.device,
         exploration_budget=config.exploration_budget,
+        sar=config.sar,
+        poe=config.poe,
+        memory=config.memory,
     )
 
 

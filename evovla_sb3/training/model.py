@@ -4,7 +4,6 @@ through the temporal ensemble). ``run`` arguments are the pipeline's run state."
 
 from __future__ import annotations
 
-from dataclasses import asdict
 from pathlib import Path
 
 from evovla_sb3.training.config import TrainConfig
@@ -39,7 +38,7 @@ def build_model(config: TrainConfig, venv, out: Path):
 
     p = config.ppo
     # PPOSettings' fields are DualValuePPO's keyword names
-    kwargs = asdict(p)
+    kwargs = p.to_dict()
     kwargs.update(
         seed=config.seed,
         device=config.device,

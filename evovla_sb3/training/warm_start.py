@@ -52,11 +52,9 @@ def warm_start(run, console: Console) -> None:
     cls = task_class(config.task)
     replay_shaping = None
     if run.shaping_config is not None:
-        import dataclasses
-
         cfg = run.shaping_config
         if cfg.poe is not None:  # as VecEvoVLAReward sets it
-            cfg = dataclasses.replace(cfg, poe=dataclasses.replace(cfg.poe, action_dim=7))
+            cfg = cfg.replace(poe=cfg.poe.replace(action_dim=7))
         replay_shaping = EvoVLAShaping(
             run.prepared.evaluator, run.prepared.dictionary, 1, cfg, cls.instruction
         )

@@ -18,8 +18,6 @@ update per ``update_every`` steps for the whole batch instead of one per env.
 
 from __future__ import annotations
 
-import dataclasses
-
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
@@ -181,7 +179,7 @@ class PoseCuriosity(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.poses = pose_provider or default_pose_provider(env)
         self.poses.bind(env)
         action_dim = int(np.prod(env.action_space.shape))
-        config = dataclasses.replace(config or POEConfig(), action_dim=action_dim)
+        config = (config or POEConfig()).replace(action_dim=action_dim)
         self.term = CuriosityTerm(1, config, seed=seed)
         self._targets = _stage_targets(env)
 
@@ -251,7 +249,7 @@ class MemoryGatedProgress(gym.Wrapper, gym.utils.RecordConstructorArgs):
                 "MemoryGatedProgress needs a StageAlignedReward below it (its image embedding "
                 "is the memory's input): wrap the env with StageAlignedReward first"
             ) from exc
-        config = dataclasses.replace(config or MemoryConfig(), input_dim=int(scorer.embed_dim))
+        config = (config or MemoryConfig()).replace(input_dim=int(scorer.embed_dim))
         self.term = ProgressTerm(1, config, seed=seed)
         self.observation_space = extend_space(
             env.observation_space, memory_spaces(config.top_k, config.dim)

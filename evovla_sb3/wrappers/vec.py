@@ -21,8 +21,6 @@ Example::
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper
@@ -81,9 +79,7 @@ class VecEvoVLAReward(VecEnvWrapper):
         config = config if config is not None else ShapingConfig()
         if config.poe is not None:
             action_dim = int(np.prod(venv.action_space.shape))
-            config = dataclasses.replace(
-                config, poe=dataclasses.replace(config.poe, action_dim=action_dim)
-            )
+            config = config.replace(poe=config.poe.replace(action_dim=action_dim))
         sub_envs = venv.envs if isinstance(venv, DummyVecEnv) else None
         default_images = ObservationImageProvider(
             ("image", "wrist_image")[: max(1, scorer.num_views)]
