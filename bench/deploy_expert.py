@@ -23,8 +23,9 @@ from evovla_sb3.deploy.robot import SimRobot
 from evovla_sb3.deploy.sim_tags import TagScene
 from evovla_sb3.deploy.tags import AprilTagPoseEstimator
 from evovla_sb3.envs import TASKS, make_env, task_class
-from evovla_sb3.evaluation.checkpoint import EVAL_SEED_OFFSET, wilson
+from evovla_sb3.evaluation.checkpoint import EVAL_SEED_OFFSET
 from evovla_sb3.evaluation.policies import ExpertPolicy
+from evovla_sb3.evaluation.statistics import wilson
 
 
 def run(task: str, episodes: int, monitored: bool) -> dict:

@@ -41,11 +41,8 @@ from pathlib import Path  # noqa: E402
 
 import torch as th  # noqa: E402
 
-from evovla_sb3.evaluation.checkpoint import (  # noqa: E402
-    EVAL_SEED_OFFSET,
-    evaluate_bundle,
-    paired_sign_test,
-)
+from evovla_sb3.evaluation.checkpoint import EVAL_SEED_OFFSET, evaluate_bundle  # noqa: E402
+from evovla_sb3.evaluation.statistics import paired_sign_test  # noqa: E402
 from evovla_sb3.training.bundle import load_bundle  # noqa: E402
 
 #: parameter-name prefixes of each ``--parts`` part

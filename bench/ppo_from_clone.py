@@ -25,7 +25,7 @@ import json  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-from evovla_sb3.evaluation.checkpoint import paired_sign_test  # noqa: E402
+from evovla_sb3.evaluation.statistics import paired_sign_test  # noqa: E402
 from evovla_sb3.training.bundle import load_bundle  # noqa: E402
 from evovla_sb3.training.config import config_from_dict  # noqa: E402
 from evovla_sb3.training.pipeline import run_training  # noqa: E402

@@ -11,7 +11,7 @@ import torch as th
 
 from evovla_sb3.algos import DualValuePPO
 from evovla_sb3.data.stats import load_task_stats
-from evovla_sb3.evaluation.checkpoint import paired_sign_test, wilson
+from evovla_sb3.evaluation.statistics import paired_sign_test, wilson
 from evovla_sb3.policies import EvoVLAPolicy
 from evovla_sb3.rewards.compact import load_default_evaluator
 from evovla_sb3.stages.pipeline import load_shipped_dictionary

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from evovla_sb3.errors import EvoVLAError
+from evovla_sb3.evaluation.statistics import sample_efficiency, wilson
 from evovla_sb3.rewards.hallucination import HallucinationMeter
 
 __all__ = [
@@ -30,9 +31,6 @@ __all__ = [
     "PolicyEval",
     "evaluate_bundle",
     "evaluate_model",
-    "paired_sign_test",
-    "sign_test_p",
-    "wilson",
 ]
 
 #: held-out evaluation seeds start here (+ the run's seed): apart from demos and training envs
@@ -41,50 +39,6 @@ EVAL_SEED_OFFSET = 1_000_000
 
 class CheckpointEvalError(EvoVLAError, ValueError):
     """A checkpoint evaluation request that does not fit the bundle (e.g. another task)."""
-
-
-def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """Wilson score interval of a binomial proportion (95% for z = 1.96); (0, 1) when n = 0.
-
-    >>> [round(v, 3) for v in wilson(5, 10)]
-    [0.237, 0.763]
-    """
-    if n <= 0:
-        return 0.0, 1.0
-    p = successes / n
-    den = 1 + z * z / n
-    centre = (p + z * z / (2 * n)) / den
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    return max(0.0, centre - half), min(1.0, centre + half)
-
-
-def paired_sign_test(before: list[bool], after: list[bool]) -> dict:
-    """Two policies' outcomes on the same episodes (same seeds, same order): episodes gained
-    and lost, and the exact two-sided sign test (McNemar's exact test) of "no change".
-
-    Only discordant episodes count: closed-loop outcomes are chaotic per episode, so a paired
-    count is what tells a real change from the ~+-7 points two equally good policies differ
-    by on 50 seeds.
-
-    >>> paired_sign_test([0, 0, 1, 0], [1, 1, 1, 0])
-    {'episodes': 4, 'gained': 2, 'lost': 0, 'p_value': 0.5}
-    """
-    if len(before) != len(after):
-        raise ValueError(f"paired outcomes need equal lengths, got {len(before)} and {len(after)}")
-    gained = sum(1 for b, a in zip(before, after, strict=True) if a and not b)
-    lost = sum(1 for b, a in zip(before, after, strict=True) if b and not a)
-    return {"episodes": len(before), "gained": gained, "lost": lost,
-            "p_value": sign_test_p(gained, lost)}  # fmt: skip
-
-
-def sign_test_p(gained: int, lost: int) -> float:
-    """Exact two-sided sign test p value of ``gained`` vs ``lost`` discordant outcomes.
-
-    >>> sign_test_p(7, 1)
-    0.0703125
-    """
-    n, k = gained + lost, min(gained, lost)
-    return min(1.0, 2 * sum(math.comb(n, i) for i in range(k + 1)) / 2**n) if n else 1.0
 
 
 @dataclass
@@ -266,7 +220,6 @@ def evaluate_bundle(
     """
     from evovla_sb3.training.bundle import load_bundle, restore_shaping
     from evovla_sb3.training.envs import make_venv, shaping_of
-    from evovla_sb3.training.report import sample_efficiency
 
     bundle = load_bundle(path)
     if bundle.task != task and not other_task:

@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from evovla_sb3.evaluation.checkpoint import sign_test_p
+from evovla_sb3.evaluation.statistics import sign_test_p
 from evovla_sb3.extras import MissingExtraError, require
 from evovla_sb3.fileio import atomic_write_text
 from evovla_sb3.study.grid import StudyError

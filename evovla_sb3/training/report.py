@@ -20,7 +20,7 @@ import json
 import math
 from pathlib import Path
 
-from evovla_sb3.evaluation.checkpoint import paired_sign_test, wilson
+from evovla_sb3.evaluation.statistics import SR_TARGET, paired_sign_test, sample_efficiency, wilson
 from evovla_sb3.fileio import atomic_write_text
 
 __all__ = [
@@ -33,38 +33,11 @@ __all__ = [
     "write_report",
 ]
 
-SR_TARGET = 0.5
 PHASES = ("prepare_demos", "prepare_dictionary", "prepare_evaluator", "bc", "ppo", "eval")
 
 
 def new_history() -> dict:
     return {"evals": [], "rollouts": [], "phases": {p: 0.0 for p in PHASES}, "bc": {}}
-
-
-def sample_efficiency(evals: list[dict], total_steps: int, target: float = SR_TARGET) -> dict:
-    """Steps to ``target`` SR: the first periodic evaluation at or above it, else censored.
-
-    >>> sample_efficiency([{"step": 0, "success_rate": 0.2}, {"step": 512, "success_rate": 0.6}],
-    ...                   1024)["steps"]
-    512
-    >>> sample_efficiency([{"step": 0, "success_rate": 0.2}], 1024)["text"]
-    'not reached by 1024'
-    """
-    for e in sorted(evals, key=lambda e: e["step"]):
-        if e["success_rate"] >= target:
-            return {
-                "target_sr": target,
-                "reached": True,
-                "steps": int(e["step"]),
-                "text": f"{int(e['step'])} steps",
-            }
-    return {
-        "target_sr": target,
-        "reached": False,
-        "steps": None,
-        "censored_at": int(total_steps),
-        "text": f"not reached by {int(total_steps)}",
-    }
 
 
 #: the intrinsic terms compared for balance: each as it enters r_i, curiosity net of the
