@@ -16,6 +16,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch as th
 from conftest import TINY_TRAIN
@@ -79,6 +80,17 @@ def test_train_writes_report_figures_and_bundles(tiny_run):
     for name in names:
         assert (out / name).stat().st_size > 1000
     assert any((out / "tb").rglob("events.out.tfevents.*"))
+    # the periodic evaluations in SB3 EvalCallback's layout (rl-zoo3's plots read it)
+    with np.load(out / "evaluations.npz") as ev:
+        steps, returns, successes = ev["timesteps"], ev["results"], ev["successes"]
+        assert list(steps) == [e["step"] for e in report["learning_curve"]]
+        assert returns.shape == successes.shape == ev["ep_lengths"].shape == (len(steps), 2)
+        assert 0 < ev["ep_lengths"].min() and ev["ep_lengths"].max() <= TINY["max_episode_steps"]
+        # the sparse task reward: 1.0 exactly for the successful episodes
+        np.testing.assert_array_equal(returns, successes.astype(float))
+        np.testing.assert_array_equal(
+            successes.mean(1), [e["success_rate"] for e in report["learning_curve"]]
+        )
     bundle = load_bundle(out / "final")
     assert bundle.step == report["steps"] and bundle.task == "stack"
     assert latest_bundle(out / "checkpoints").name == f"step_{report['steps']:08d}"
@@ -87,6 +99,24 @@ def test_train_writes_report_figures_and_bundles(tiny_run):
     (dictionary,) = (cache / "stack").glob("*.dictionary.json")
     # keyed by the discovery's sources: changed event detection or wording rediscovers
     assert f"discovery{discovery_fingerprint()}" in dictionary.name
+
+
+def test_eval_records_videos_of_a_bundle(tiny_run, tmp_path):
+    _, _, out, _ = tiny_run
+    args = ["eval", "--policy", str(out / "final"), "--task", "stack", "--episodes", "2"]
+    result = runner.invoke(app, [*args, "--seed", "5", "--video", str(tmp_path), "--json"])
+    assert result.exit_code == 0, result.output
+    got = _json_line(result)
+    names = sorted(Path(p).name for p in got["videos"])
+    assert names == [f"episode_seed{s}_{c}.mp4" for s in (5, 6) for c in ("third_person", "wrist")]
+    import imageio.v2 as imageio
+
+    for path in got["videos"]:
+        frames = imageio.mimread(path)
+        episode = 0 if "seed5" in path else 1
+        # the reset frame and one per step, but the last (the env reset on it)
+        assert len(frames) == got["episode_lengths"][episode]
+        assert frames[0].shape == (256, 256, 3)
 
 
 def test_eval_with_the_bundle(tiny_run):

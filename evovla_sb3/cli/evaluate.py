@@ -132,8 +132,6 @@ def _eval_bundle(
             f"--policy {path}: neither a reference policy ({', '.join(POLICIES)}) nor an "
             "existing checkpoint bundle folder"
         )
-    if video is not None:
-        raise fail("--video records reference policies only; drop it for a checkpoint bundle")
     try:
         bundle = load_bundle(path)
         if bundle.task != task:
@@ -153,7 +151,10 @@ def _eval_bundle(
             seed,
             on_episode=lambda r: progress.update(bar, advance=1, sr=f"{r.success_rate:.0%}"),
             executor=executor,
+            video_dir=video,
         )
     console.print(_bundle_table(out))
+    if out["videos"]:
+        console.print(f"videos: {video} ({len(out['videos'])} files)")
     if json_out:
         typer.echo(json.dumps(out))

@@ -49,6 +49,7 @@ class PolicyEval:
     num_stages: int
     successes: list[bool] = field(default_factory=list)
     lengths: list[int] = field(default_factory=list)
+    returns: list[float] = field(default_factory=list)
     stages_completed: list[int] = field(default_factory=list)
     stage_progress: list[float] = field(default_factory=list)
     hr: float = math.nan
@@ -56,6 +57,7 @@ class PolicyEval:
     hr_hallucinated: int = 0
     hr_steps: int = 0
     hr_stage_map: str = "identity"
+    videos: list[str] = field(default_factory=list)
 
     @property
     def success_rate(self) -> float:
@@ -71,6 +73,7 @@ class PolicyEval:
             "success_rate_ci95": [lo, hi],
             "successes": [bool(s) for s in self.successes],
             "episode_lengths": self.lengths,
+            "episode_returns": self.returns,
             "stages_completed": self.stages_completed,
             "stage_progress": self.stage_progress,
             "hr": None if math.isnan(self.hr) else self.hr,
@@ -101,6 +104,23 @@ class _StageProbe:
         return out["u_kappa"], out["kappa_scored"]
 
 
+def _recorders(venv, video_dir) -> list:
+    """One :class:`~evovla_sb3.evaluation.video.EpisodeRecorder` per env of ``venv``, or []."""
+    if video_dir is None:
+        return []
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from evovla_sb3.evaluation.video import EpisodeRecorder
+
+    base = venv.unwrapped
+    if not isinstance(base, DummyVecEnv):
+        raise CheckpointEvalError(
+            f"video_dir: recording renders each env in this process, which "
+            f"{type(base).__name__} does not allow; evaluate on a DummyVecEnv"
+        )
+    return [EpisodeRecorder(video_dir) for _ in range(base.num_envs)]
+
+
 def evaluate_model(
     model,
     venv,
@@ -113,6 +133,7 @@ def evaluate_model(
     on_episode=None,
     executor: str = "first",
     score: bool = True,
+    video_dir: str | Path | None = None,
 ) -> PolicyEval:
     """Roll ``model`` out for ``episodes`` seeded episodes on ``venv``; SR, HR, stage progress.
 
@@ -132,6 +153,12 @@ def evaluate_model(
             (temporal ensembling, deterministic).
         score: measure the Hallucination Rate (False for envs without cameras: HR is then
             reported undefined, with no step above theta).
+        video_dir: when given, both cameras of every episode as MP4s there
+            (``episode_seed<k>_third_person.mp4``, ``..._wrist.mp4``; :attr:`PolicyEval.videos`);
+            needs a DummyVecEnv of our envs underneath.
+
+    Episode returns (:attr:`PolicyEval.returns`) sum the extrinsic reward (the task's; with
+    shaping, ``info["reward_extrinsic"]``).
     """
     from evovla_sb3.evaluation.executors import make_executor
 
@@ -147,18 +174,27 @@ def evaluate_model(
     stage_probe = None if probe is None else _StageProbe(probe[0], probe[1], n, probe[2])
     kwargs = {"deterministic": deterministic} if executor == "first" else {}
     act = make_executor(executor, model, **kwargs)
+    recorders = _recorders(venv, video_dir)
     for start in range(0, episodes, n):
         active = np.arange(n) < min(n, episodes - start)
         venv.seed(seed + start)
         obs = venv.reset()
         finished = np.zeros(n, bool)
         length = np.zeros(n, int)
+        returns = np.zeros(n)
         act.reset(n)
+        for i in np.flatnonzero(active) if recorders else ():
+            recorders[i].clear()
+            recorders[i].capture(venv.unwrapped.envs[i])
         while not finished[active].all():
-            obs, _, dones, infos = venv.step(act(obs))
+            obs, rewards, dones, infos = venv.step(act(obs))
             dones = np.asarray(dones, bool)
             act.episode_done(dones)
             counting = active & ~finished
+            for i in np.flatnonzero(counting):
+                returns[i] += float(infos[i].get("reward_extrinsic", rewards[i]))
+                if recorders and not dones[i]:  # a done env has already reset
+                    recorders[i].capture(venv.unwrapped.envs[i])
             if not score:  # no camera to score (the privileged-state policy): HR undefined
                 u, k_scored = np.zeros(n), np.zeros(n, int)
             elif stage_probe is not None:
@@ -183,6 +219,10 @@ def evaluate_model(
                 finals.append(complete)
                 result.successes.append(bool(infos[i]["is_success"]))
                 result.lengths.append(int(length[i]))
+                result.returns.append(float(returns[i]))
+                if recorders:
+                    stem = f"episode_seed{seed + start + i}"
+                    result.videos += [str(p) for p in recorders[i].save(stem)]
                 result.stages_completed.append(int(complete.sum()))
                 if on_episode is not None:
                     on_episode(result)
@@ -203,6 +243,7 @@ def evaluate_bundle(
     source=None,
     other_task: bool = False,
     executor: str | None = None,
+    video_dir: str | Path | None = None,
 ) -> tuple[dict, PolicyEval]:
     """Evaluate a checkpoint bundle on ``task``: ``(json dict, PolicyEval)``.
 
@@ -212,7 +253,7 @@ def evaluate_bundle(
     ``source`` (an :class:`~evovla_sb3.training.envs.EnvSource`) runs it on other envs than our
     simulator (a robot, one env); ``other_task`` allows a task the bundle was not trained on (the
     unseen-task protocol's "before" figure: the bundle's own dictionary, normalization and HR
-    stage map, of its own task).
+    stage map, of its own task). ``video_dir``: MP4s of both cameras per episode there.
 
     Raises:
         BundleError: ``path`` is not a bundle.
@@ -262,6 +303,7 @@ def evaluate_bundle(
             on_episode=on_episode,
             executor=executor,
             score=not privileged,
+            video_dir=video_dir,
         )
     finally:
         venv.close()
@@ -272,6 +314,7 @@ def evaluate_bundle(
         "step": bundle.step,
         "executor": executor,
         **result.to_json(),
+        "videos": result.videos,
         "sample_efficiency": sample_efficiency(bundle.history.get("evals", []), bundle.step),
     }
     return out, result

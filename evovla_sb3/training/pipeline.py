@@ -62,7 +62,13 @@ from evovla_sb3.training.model import (
     hold_memory,
     start_fine_tuning,
 )
-from evovla_sb3.training.report import build_report, new_history, write_figures, write_report
+from evovla_sb3.training.report import (
+    build_report,
+    new_history,
+    write_evaluations,
+    write_figures,
+    write_report,
+)
 from evovla_sb3.training.warm_start import progress_bar as _progress
 from evovla_sb3.training.warm_start import warm_start
 
@@ -530,6 +536,7 @@ def run_training(
             },
         )
         report["figures"] = [str(p) for p in write_figures(report, out)]
+        write_evaluations([*history["evals"], final], config.periodic_eval_episodes, out)
         write_report(report, out)
         run.checkpoint(final_bundle)
     finally:

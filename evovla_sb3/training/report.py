@@ -21,7 +21,7 @@ import math
 from pathlib import Path
 
 from evovla_sb3.evaluation.statistics import SR_TARGET, paired_sign_test, sample_efficiency, wilson
-from evovla_sb3.fileio import atomic_write_text
+from evovla_sb3.fileio import atomic_write, atomic_write_text
 
 __all__ = [
     "build_report",
@@ -264,6 +264,31 @@ def _stage_figure(plt, by_stage: dict, path: Path) -> Path:
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
+
+
+def write_evaluations(evals: list[dict], episodes: int, out: str | Path) -> Path | None:
+    """``out/evaluations.npz`` in the layout of SB3's EvalCallback (what rl-zoo3's plots read).
+
+    ``timesteps`` (n_evals,), ``results`` (n_evals, episodes: extrinsic episode returns),
+    ``ep_lengths`` and ``successes`` (same shape), from the evaluations of ``evals`` that ran
+    ``episodes`` episodes: the periodic ones (and the BC-only and final ones when they ran as
+    many), so the arrays are rectangular as SB3's are; one row per step (the last evaluation at
+    it). None (nothing written) when there is none.
+    """
+    import numpy as np
+
+    by_step = {e["step"]: e for e in evals if e.get("episodes") == episodes}  # the last per step
+    rows = [by_step[s] for s in sorted(by_step) if "episode_returns" in by_step[s]]
+    if not rows:
+        return None
+    arrays = {
+        "timesteps": np.array([e["step"] for e in rows], np.int64),
+        "results": np.array([e["episode_returns"] for e in rows], np.float64),
+        "ep_lengths": np.array([e["episode_lengths"] for e in rows], np.int64),
+        "successes": np.array([e["successes"] for e in rows], bool),
+    }
+    path = Path(out) / "evaluations.npz"
+    return atomic_write(path, lambda tmp: np.savez(tmp, **arrays), suffix=".npz")
 
 
 def write_report(report: dict, out: str | Path) -> Path:
