@@ -13,6 +13,7 @@ openclip   open_clip_torch          :class:`~evovla_sb3.rewards.openclip_scorer.
 deploy     pupil-apriltags          AprilTag object poses in ``evovla deploy``
 ray        ray[tune]                ``evovla compare --backend ray`` (the default backend)
 study      rliable                  the IQM column of a study's aggregate (n >= 5 seeds)
+track      wandb                    ``evovla train --track wandb``
 ========== ======================== ===================================================
 
 Example::
@@ -39,6 +40,7 @@ EXTRAS = {
     "deploy": ("pupil-apriltags",),
     "ray": ("ray[tune]",),
     "study": ("rliable",),
+    "track": ("wandb",),
 }
 
 

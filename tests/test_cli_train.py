@@ -244,3 +244,30 @@ def test_sigkill_mid_training_then_resume_reaches_the_total(tiny_run, tmp_path):
     lhm_a, lhm_b = (b.shaping_state()["lhm"]["module"] for b in (final, first))
     weights = [k for k in lhm_a if k.split(".")[-1] not in _EPISODE_BUFFERS]
     assert weights and all(th.equal(lhm_a[k], lhm_b[k]) for k in weights)
+
+
+def test_track_wandb_writes_an_offline_run_with_the_config_and_figures(tmp_path, monkeypatch):
+    pytest.importorskip("wandb")
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("WANDB_SILENT", "true")
+    out = tmp_path / "run"
+    args = ["train", "--config", str(_config(tmp_path, "tiny")), "--out", str(out)]
+    result = runner.invoke(app, [*args, "--cache", str(tmp_path / "cache"), "--track", "wandb"])
+    assert result.exit_code == 0, result.output
+    (run_dir,) = (out / "wandb").glob("offline-run-*")
+    # offline, the run is one record log for `wandb sync`: the config, SB3's TensorBoard
+    # scalars (mirrored) and the report's summary are in it
+    (log,) = run_dir.glob("*.wandb")
+    records = log.read_bytes()
+    for key in (b"learning_rate", b"time/fps", b"train/", b"final/success_rate"):
+        assert key in records, key
+
+
+def test_track_wandb_without_the_extra_is_refused_before_any_work(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "wandb", None)
+    out = tmp_path / "run"
+    args = ["train", "--config", str(_config(tmp_path, "tiny")), "--out", str(out)]
+    result = runner.invoke(app, [*args, "--track", "wandb"])
+    assert result.exit_code == 2
+    assert 'pip install "evovla-sb3[track]"' in result.output and "Traceback" not in result.output
+    assert not out.exists()

@@ -124,6 +124,13 @@ def train_command(
             " values as JSON, else a string).",
         ),
     ] = None,
+    track: Annotated[
+        str,
+        typer.Option(
+            help="Experiment tracker next to TensorBoard: none or wandb (the [track] extra; "
+            "offline unless WANDB_MODE=online)."
+        ),
+    ] = "none",
     print_config: Annotated[
         bool,
         typer.Option(
@@ -139,6 +146,12 @@ def train_command(
     demos folder), checked before any work.
     """
     from evovla_sb3.training.pipeline import run_training, validate_run
+    from evovla_sb3.training.tracking import TRACKERS, check_tracker, record_report, tracking
+
+    if track not in TRACKERS:
+        raise typer.BadParameter(
+            f"{track!r}; choose one of {', '.join(TRACKERS)}", param_hint="--track"
+        )
 
     console = Console(stderr=True)
     try:
@@ -155,11 +168,14 @@ def train_command(
             typer.echo(json.dumps(cfg.to_dict(), indent=1))
             raise typer.Exit(0)
         validate_run(cfg, out, resume)  # everything, before any work
+        check_tracker(track)  # a missing [track] extra
     except EvoVLAError as err:
         console.print(f"error: {err}", markup=False, highlight=False, soft_wrap=True)
         raise typer.Exit(2) from err
     try:
-        report = run_training(cfg, out, cache, resume, console)
+        with tracking(track, cfg, out) as tracker:
+            report = run_training(cfg, out, cache, resume, console)
+            record_report(tracker, report)
     except EvoVLAError as err:  # the run itself failed
         console.print(f"error: {err}", markup=False, highlight=False, soft_wrap=True)
         raise typer.Exit(1) from err
