@@ -271,3 +271,16 @@ def test_track_wandb_without_the_extra_is_refused_before_any_work(tmp_path, monk
     assert result.exit_code == 2
     assert 'pip install "evovla-sb3[track]"' in result.output and "Traceback" not in result.output
     assert not out.exists()
+
+
+def test_train_with_subprocess_envs_and_dagger(tmp_path):
+    """`--set vec_env=subproc`: PPO's envs in subprocesses, DAgger on an in-process twin."""
+    out = tmp_path / "run"
+    config = _config(tmp_path, "sub", dagger_rounds=1, dagger_episodes=2, total_steps=32)
+    args = ["train", "--config", str(config), "--out", str(out), "--cache", str(tmp_path / "c")]
+    result = runner.invoke(app, [*args, "--set", "vec_env=subproc", "--json"])
+    assert result.exit_code == 0, result.output
+    report = json.loads((out / "report.json").read_text())
+    assert report["config"]["vec_env"] == "subproc" and report["steps"] >= 32
+    assert report["bc"]["dagger"][0]["episodes"] == 2
+    assert sum(row["steps"] for row in report["reward_terms_by_stage"].values()) == report["steps"]

@@ -78,7 +78,10 @@ class TrainConfig(Settings):
         baseline: one of :data:`BASELINES`.
         total_steps: PPO environment steps (all envs together), int >= 0.
         seed: seeds demos, evaluator, BC, PPO and evaluation, int >= 0.
-        n_envs: parallel envs (DummyVecEnv), int in [1, 64].
+        n_envs: parallel envs of PPO's rollouts, int in [1, 64].
+        vec_env: where those envs run: ``"dummy"`` (one process, SB3's DummyVecEnv) or
+            ``"subproc"`` (one process each, SubprocVecEnv; the shaping reads the poses from
+            ``info``). Evaluations and DAgger's rollouts run in this process either way.
         image_size: camera resolution for training, int in [16, 256].
         demos: scripted demonstrations collected for BC and calibration, int >= 1.
         calibrate_epochs: compact-evaluator training epochs, int >= 1.
@@ -168,6 +171,7 @@ class TrainConfig(Settings):
     total_steps: Annotated[int, _int(0)] = 12288
     seed: Annotated[int, _int(0)] = 0
     n_envs: Annotated[int, _int(1, 64)] = 4
+    vec_env: Literal["dummy", "subproc"] = "dummy"
     image_size: Annotated[int, _int(16, 256)] = 64
     demos: Annotated[int, _int(1)] = 50
     calibrate_epochs: Annotated[int, _int(1)] = 6

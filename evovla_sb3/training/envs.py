@@ -15,16 +15,18 @@ reads there (AprilTags): ``evovla deploy`` trains and evaluates through the same
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import gymnasium as gym
 import numpy as np
-from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
 
 from evovla_sb3.data.stats import NormalizeAction, NormalizeProprio
 from evovla_sb3.envs import make_env, task_class
 from evovla_sb3.rewards.shaping import ShapingConfig
+from evovla_sb3.wrappers.providers import InfoPoseProvider, PosesInInfo
 
 __all__ = [
     "TRAIN_SEED_OFFSET",
@@ -133,6 +135,17 @@ def make_policy_env(
     return NormalizeAction(NormalizeProprio(env, stats=stats), stats=stats)
 
 
+#: ``vec_env`` -> SB3 VecEnv class of the policy envs
+VEC_ENVS = {"dummy": DummyVecEnv, "subproc": SubprocVecEnv}
+
+
+def _policy_env(task, image_size, stats, max_episode_steps, source, privileged, info_poses):
+    """:func:`make_policy_env`, with the poses in ``info`` when the shaping reads them there
+    (a module-level function: subprocesses rebuild it from its arguments)."""
+    env = make_policy_env(task, image_size, stats, max_episode_steps, source, privileged)
+    return PosesInInfo(env) if info_poses else env
+
+
 def shaping_config_for(config) -> ShapingConfig | None:
     """The run's ShapingConfig (None for the baselines without shaping)."""
     if config.baseline != "evovla":
@@ -160,19 +173,31 @@ def make_venv(
     max_episode_steps: int | None = None,
     source: EnvSource | None = None,
     privileged: bool = False,
+    vec_env: str = "dummy",
 ):
-    """``n_envs`` policy envs in a DummyVecEnv (+ VecEvoVLAReward with shaping) + VecMonitor."""
-    venv = DummyVecEnv(
-        [lambda: make_policy_env(task, image_size, stats, max_episode_steps, source, privileged)]
-        * n_envs
+    """``n_envs`` policy envs in a DummyVecEnv or SubprocVecEnv (``vec_env``), + VecEvoVLAReward
+    with shaping, + VecMonitor.
+
+    With POE on our simulator, each env writes its poses into ``info["poses"]``
+    (:class:`~evovla_sb3.wrappers.providers.PosesInInfo`) and the shaping reads them there
+    (:class:`~evovla_sb3.wrappers.providers.InfoPoseProvider`): the same code path in this
+    process and in subprocesses, terminal states included.
+    """
+    if vec_env not in VEC_ENVS:
+        raise ValueError(f"vec_env={vec_env!r}; choose one of {', '.join(VEC_ENVS)}")
+    info_poses = source is None and shaping_config is not None and shaping_config.poe is not None
+    factory = functools.partial(
+        _policy_env, task, image_size, stats, max_episode_steps, source, privileged, info_poses
     )
+    venv = VEC_ENVS[vec_env]([factory] * n_envs)
     if shaping_config is not None:
         from evovla_sb3.wrappers.vec import VecEvoVLAReward
 
         poses = None
         if source is not None and source.pose_provider is not None:
             poses = [source.pose_provider() for _ in range(n_envs)]
-        # directly on the DummyVecEnv: its default pose providers read each sub-env's simulator
+        elif info_poses:
+            poses = InfoPoseProvider.for_discoverse(task_class(task).object_names)
         venv = VecEvoVLAReward(
             venv,
             evaluator,

@@ -461,6 +461,7 @@ def run_training(
         config.max_episode_steps,
         source,
         config.privileged,
+        vec_env=config.vec_env,
     )
     try:
         if bundle is not None:

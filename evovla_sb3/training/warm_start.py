@@ -122,7 +122,8 @@ def _dagger(run, data, progress) -> tuple[object, list[dict]]:
     if config.dagger_rounds == 0:
         return data, []
     normalizer = Normalizer(run.stats)
-    labeller = ExpertLabeller(run.venv)
+    venv = _labelled_venv(run)
+    labeller = ExpertLabeller(venv)
     summaries, parts = [], [data]
     offset = int(data.demo_index.max()) + 1 if len(data) else 0
 
@@ -134,7 +135,7 @@ def _dagger(run, data, progress) -> tuple[object, list[dict]]:
             f"DAgger {r} (episodes, expert {beta:.2f})", total=config.dagger_episodes
         )
         rollouts = collect_dagger(
-            run.venv,
+            venv,
             labeller,
             policy_fn,
             config.dagger_episodes,
@@ -176,6 +177,38 @@ def _dagger(run, data, progress) -> tuple[object, list[dict]]:
                 "loss": losses[-1] if losses else None,
             }
         )
+    if venv is not run.venv:  # what the shaping learned during the rounds goes on with PPO
+        if shaping_of(venv) is not None:
+            copy_shaping_weights(shaping_of(venv), shaping_of(run.venv))
+        venv.close()
     # PPO's first reset must come from the training seeds again
     run.venv.seed(config.seed + TRAIN_SEED_OFFSET)
     return data, summaries
+
+
+def _labelled_venv(run):
+    """The venv DAgger rolls out in: the training one, or with ``vec_env = "subproc"`` (whose
+    simulators the expert cannot read from this process) a DummyVecEnv twin of it, its shaping
+    starting from the training shaping's weights."""
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from evovla_sb3.training.envs import make_venv
+
+    if isinstance(run.venv.unwrapped, DummyVecEnv):
+        return run.venv
+    config, prepared = run.config, run.prepared
+    twin = make_venv(
+        config.task,
+        config.n_envs,
+        config.image_size,
+        run.stats,
+        run.shaping_config,
+        prepared.evaluator,
+        prepared.dictionary,
+        config.max_episode_steps,
+        run.source,
+        config.privileged,
+    )
+    if shaping_of(twin) is not None:
+        copy_shaping_weights(shaping_of(run.venv), shaping_of(twin))
+    return twin

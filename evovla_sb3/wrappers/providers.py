@@ -36,14 +36,17 @@ import numpy as np
 from evovla_sb3.errors import EvoVLAError
 
 __all__ = [
+    "POSES_KEY",
     "DiscoversePoseProvider",
     "ImageProvider",
+    "InfoPoseProvider",
     "MissingImageError",
     "MissingPoseError",
     "ObservationImageProvider",
     "ObservationPoseProvider",
     "Pose",
     "PoseProvider",
+    "PosesInInfo",
     "RenderImageProvider",
     "default_pose_provider",
 ]
@@ -293,6 +296,81 @@ class DiscoversePoseProvider(PoseProvider):
         adr = physics.free_qpos[name]
         obj = base.data.qpos[adr : adr + 7]
         return (physics.tcp.copy(), quat), (obj[:3].copy(), obj[3:7].copy())
+
+
+#: ``info`` key of :class:`PosesInInfo`: ``{"ee": (7,), <object>: (7,), ...}``, position (m) then
+#: wxyz quaternion, float64; privileged (the simulator's truth), never an observation key
+POSES_KEY = "poses"
+
+
+class PosesInInfo(gym.Wrapper):
+    """Writes the simulator's end-effector and object poses into ``info["poses"]`` every step.
+
+    For VecEnvs whose sub-envs live in other processes (``SubprocVecEnv``): the shaping reads
+    the poses from ``info`` with :class:`InfoPoseProvider` instead of the simulator, and sees
+    the terminal state too (the info of a done step is the terminal one).
+
+    Example::
+
+        env = PosesInInfo(gym.make("EvoVLA/Stack-v0", obs_mode="pixels"))
+        obs, info = env.reset(seed=0)
+        info["poses"]["ee"], info["poses"]["cube_a"]   # (7,) each: position, wxyz quaternion
+    """
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self._reader = DiscoversePoseProvider(env)  # MissingPoseError: not one of our tasks
+
+    def _poses(self) -> dict[str, np.ndarray]:
+        out = {}
+        for name in self.env.unwrapped.object_names:
+            (ee_pos, ee_quat), (pos, quat) = self._reader(None, {}, name)
+            out.setdefault("ee", np.concatenate([ee_pos, ee_quat]))
+            out[name] = np.concatenate([pos, quat])
+        return out
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        return obs, {**info, POSES_KEY: self._poses()}
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return obs, reward, terminated, truncated, {**info, POSES_KEY: self._poses()}
+
+
+class InfoPoseProvider(PoseProvider):
+    """Poses from ``info["poses"]`` (written by :class:`PosesInInfo`); works in any VecEnv.
+
+    Args:
+        objects: the object names ``info["poses"]`` holds, the first the default target.
+        symmetry: object name -> yaw symmetry order (missing names: 1).
+    """
+
+    def __init__(self, objects: Sequence[str], symmetry: dict[str, int] | None = None) -> None:
+        if not objects:
+            raise MissingPoseError("InfoPoseProvider needs at least one object name")
+        self.objects, self.symmetry = tuple(objects), dict(symmetry or {})
+
+    @classmethod
+    def for_discoverse(cls, object_names: Sequence[str]) -> InfoPoseProvider:
+        """Our tasks' objects with their yaw symmetries (cubes 4, bars 2)."""
+        return cls(object_names, _discoverse_symmetry(object_names))
+
+    def yaw_symmetry(self, target: str | None) -> int:
+        return int(self.symmetry.get(target or self.objects[0], 1))
+
+    def __call__(self, obs: Any, info: dict, target: str | None) -> tuple[Pose, Pose]:
+        poses = info.get(POSES_KEY) if isinstance(info, dict) else None
+        if poses is None:
+            raise MissingPoseError(
+                f"info has no {POSES_KEY!r}: wrap each env in PosesInInfo (in the subprocess, "
+                "inside the env factory), or use another pose provider"
+            )
+        name = target or self.objects[0]
+        if name not in poses:
+            raise MissingPoseError(f"info[{POSES_KEY!r}] has no object {name!r}: {sorted(poses)}")
+        ee, obj = np.asarray(poses["ee"], np.float64), np.asarray(poses[name], np.float64)
+        return (ee[:3].copy(), ee[3:7].copy()), (obj[:3].copy(), obj[3:7].copy())
 
 
 def default_pose_provider(env: gym.Env) -> PoseProvider:

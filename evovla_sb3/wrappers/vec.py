@@ -161,7 +161,11 @@ class VecEvoVLAReward(VecEnvWrapper):
         if dones.any():
             # the keys as they were at the terminal step, then the reset envs' fresh ones
             terminal_extra = {k: v[dones] for k, v in extra.items()}
-            reset_read = None if self.pose_providers is None else self._reader(now, infos, None)
+            # the reset envs' poses: their reset info (the step's info is the terminal one)
+            reset_infos = list(getattr(self.venv, "reset_infos", infos))
+            reset_read = (
+                None if self.pose_providers is None else self._reader(now, reset_infos, None)
+            )
             self.shaping.observe_reset(dones, reset_read)
             extra["stage"] = self.shaping.stage.kappa.copy()
             if self.shaping.progress is not None:
