@@ -16,6 +16,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch as th
 from conftest import TINY_TRAIN
@@ -79,6 +80,17 @@ def test_train_writes_report_figures_and_bundles(tiny_run):
     for name in names:
         assert (out / name).stat().st_size > 1000
     assert any((out / "tb").rglob("events.out.tfevents.*"))
+    # the periodic evaluations in SB3 EvalCallback's layout (rl-zoo3's plots read it)
+    with np.load(out / "evaluations.npz") as ev:
+        steps, returns, successes = ev["timesteps"], ev["results"], ev["successes"]
+        assert list(steps) == [e["step"] for e in report["learning_curve"]]
+        assert returns.shape == successes.shape == ev["ep_lengths"].shape == (len(steps), 2)
+        assert 0 < ev["ep_lengths"].min() and ev["ep_lengths"].max() <= TINY["max_episode_steps"]
+        # the sparse task reward: 1.0 exactly for the successful episodes
+        np.testing.assert_array_equal(returns, successes.astype(float))
+        np.testing.assert_array_equal(
+            successes.mean(1), [e["success_rate"] for e in report["learning_curve"]]
+        )
     bundle = load_bundle(out / "final")
     assert bundle.step == report["steps"] and bundle.task == "stack"
     assert latest_bundle(out / "checkpoints").name == f"step_{report['steps']:08d}"
@@ -87,6 +99,24 @@ def test_train_writes_report_figures_and_bundles(tiny_run):
     (dictionary,) = (cache / "stack").glob("*.dictionary.json")
     # keyed by the discovery's sources: changed event detection or wording rediscovers
     assert f"discovery{discovery_fingerprint()}" in dictionary.name
+
+
+def test_eval_records_videos_of_a_bundle(tiny_run, tmp_path):
+    _, _, out, _ = tiny_run
+    args = ["eval", "--policy", str(out / "final"), "--task", "stack", "--episodes", "2"]
+    result = runner.invoke(app, [*args, "--seed", "5", "--video", str(tmp_path), "--json"])
+    assert result.exit_code == 0, result.output
+    got = _json_line(result)
+    names = sorted(Path(p).name for p in got["videos"])
+    assert names == [f"episode_seed{s}_{c}.mp4" for s in (5, 6) for c in ("third_person", "wrist")]
+    import imageio.v2 as imageio
+
+    for path in got["videos"]:
+        frames = imageio.mimread(path)
+        episode = 0 if "seed5" in path else 1
+        # the reset frame and one per step, but the last (the env reset on it)
+        assert len(frames) == got["episode_lengths"][episode]
+        assert frames[0].shape == (256, 256, 3)
 
 
 def test_eval_with_the_bundle(tiny_run):
@@ -214,3 +244,43 @@ def test_sigkill_mid_training_then_resume_reaches_the_total(tiny_run, tmp_path):
     lhm_a, lhm_b = (b.shaping_state()["lhm"]["module"] for b in (final, first))
     weights = [k for k in lhm_a if k.split(".")[-1] not in _EPISODE_BUFFERS]
     assert weights and all(th.equal(lhm_a[k], lhm_b[k]) for k in weights)
+
+
+def test_track_wandb_writes_an_offline_run_with_the_config_and_figures(tmp_path, monkeypatch):
+    pytest.importorskip("wandb")
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("WANDB_SILENT", "true")
+    out = tmp_path / "run"
+    args = ["train", "--config", str(_config(tmp_path, "tiny")), "--out", str(out)]
+    result = runner.invoke(app, [*args, "--cache", str(tmp_path / "cache"), "--track", "wandb"])
+    assert result.exit_code == 0, result.output
+    (run_dir,) = (out / "wandb").glob("offline-run-*")
+    # offline, the run is one record log for `wandb sync`: the config, SB3's TensorBoard
+    # scalars (mirrored) and the report's summary are in it
+    (log,) = run_dir.glob("*.wandb")
+    records = log.read_bytes()
+    for key in (b"learning_rate", b"time/fps", b"train/", b"final/success_rate"):
+        assert key in records, key
+
+
+def test_track_wandb_without_the_extra_is_refused_before_any_work(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "wandb", None)
+    out = tmp_path / "run"
+    args = ["train", "--config", str(_config(tmp_path, "tiny")), "--out", str(out)]
+    result = runner.invoke(app, [*args, "--track", "wandb"])
+    assert result.exit_code == 2
+    assert 'pip install "evovla-sb3[track]"' in result.output and "Traceback" not in result.output
+    assert not out.exists()
+
+
+def test_train_with_subprocess_envs_and_dagger(tmp_path):
+    """`--set vec_env=subproc`: PPO's envs in subprocesses, DAgger on an in-process twin."""
+    out = tmp_path / "run"
+    config = _config(tmp_path, "sub", dagger_rounds=1, dagger_episodes=2, total_steps=32)
+    args = ["train", "--config", str(config), "--out", str(out), "--cache", str(tmp_path / "c")]
+    result = runner.invoke(app, [*args, "--set", "vec_env=subproc", "--json"])
+    assert result.exit_code == 0, result.output
+    report = json.loads((out / "report.json").read_text())
+    assert report["config"]["vec_env"] == "subproc" and report["steps"] >= 32
+    assert report["bc"]["dagger"][0]["episodes"] == 2
+    assert sum(row["steps"] for row in report["reward_terms_by_stage"].values()) == report["steps"]
