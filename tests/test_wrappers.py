@@ -199,3 +199,64 @@ def test_shaping_config_round_trips_and_rejects_unknown_keys():
         ShapingConfig(rho=-1.0)
     with pytest.raises(Exception, match="unknown ablation"):
         ShapingConfig.ablation("no_reward")
+
+
+def test_every_shaping_config_field_reaches_both_entry_points(dictionary):
+    """shape_env's wrapper stack and VecEvoVLAReward read the same ShapingConfig the same way;
+    a new ShapingConfig field fails here until it is checked on both."""
+    import torch as th
+
+    from evovla_sb3.rewards.sar import SARConfig
+    from evovla_sb3.wrappers import CappedExploration, IntrinsicReward, MemoryGatedProgress
+
+    cfg = small_config(rho=0.3, seed=7, torch_threads=2, exploration_budget=0.25)
+    cfg.sar = SARConfig(tau=0.1, window=4, theta=0.6)
+    scorer = TinyScorer()
+    env = shape_env(stack_env(), scorer, dictionary, cfg)
+    shaping = VecEvoVLAReward(DummyVecEnv([stack_env]), scorer, dictionary, cfg).shaping
+
+    def layer(cls):
+        found = env
+        while not isinstance(found, cls):
+            found = found.env
+        return found
+
+    def weights(module) -> list:
+        return [p.detach().clone() for p in module.parameters()]
+
+    stage, cur = layer(StageAlignedReward).term, layer(PoseCuriosity).term
+    prog = layer(MemoryGatedProgress).term
+    checks = {
+        "rho": (layer(IntrinsicReward).rho, shaping.config.rho, 0.3),
+        "sar": (stage.config, shaping.stage.config, cfg.sar),
+        "poe": (cur.config, shaping.curiosity.config, cfg.poe.replace(action_dim=7)),
+        "memory": (
+            prog.config,
+            shaping.progress.config,
+            cfg.memory.replace(input_dim=scorer.embed_dim),
+        ),
+        "device": (cur.model.device, shaping.curiosity.model.device, th.device("cpu")),
+        "torch_threads": (
+            (stage.threads, cur.threads, prog.threads),
+            (shaping.stage.threads, shaping.curiosity.threads, shaping.progress.threads),
+            (2, 2, 2),
+        ),
+        "exploration_budget": (
+            layer(CappedExploration).budget.budget,
+            shaping.budget.budget,
+            0.25,
+        ),
+    }
+    for name, (ours, batched, expected) in checks.items():
+        assert ours == batched == expected, name
+    # the seed: the same initial world-model and memory weights on both sides
+    for a, b in zip(
+        weights(cur.model.forward_model),
+        weights(shaping.curiosity.model.forward_model),
+        strict=True,
+    ):
+        assert th.equal(a, b)
+    for a, b in zip(weights(prog.memory.gru), weights(shaping.progress.memory.gru), strict=True):
+        assert th.equal(a, b)
+    assert set(checks) | {"seed"} == set(ShapingConfig.model_fields)
+    env.close()

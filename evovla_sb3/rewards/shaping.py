@@ -290,14 +290,12 @@ class EvoVLAShaping:
                 poe["loss_forward_bar"],
             )
             # the next transition starts here, measured on the target of the stage now active
-            moved = sar["advanced"] & ok
-            if moved.any():
-                rows = np.flatnonzero(moved)
-                z_new, ok_new = self._z(rows, [self.stage.target(i) for i in rows], read_next)
-                z_next[moved] = z_new[moved]
-                ok[moved] &= ok_new[moved]  # the new target may be out of sight
-            self.curiosity.observe(z_next, ok)
-            self.curiosity.has_prev &= ok
+            self.curiosity.begin_next(
+                z_next,
+                ok,
+                sar["advanced"],
+                lambda rows: self._z(rows, [self.stage.target(i) for i in rows], read_next),
+            )
         r_prog = np.zeros(n)
         out["progress_gate"] = np.full(n, np.nan)
         if self.progress is not None:

@@ -170,6 +170,23 @@ class CuriosityTerm:
                 out[k] = res[k]
         return out
 
+    def begin_next(self, z_next, ok, advanced, reread) -> None:
+        """Start each env's next transition, after :meth:`step`: at ``z_next`` ``(n, 6)``, or,
+        where the tracker advanced and the pose was seen, at the pose relative to the new
+        stage's target, ``reread(rows) -> (z (n, 6), ok (n,))`` (only ``rows`` are read). An env
+        whose pose was not seen (``ok`` False) has no previous pose for the next step.
+
+        The one place of this order: the batched shaping and the gymnasium wrapper both call it.
+        """
+        z_next, ok = np.array(z_next, np.float64), np.array(ok, bool)
+        moved = np.asarray(advanced, bool) & ok
+        if moved.any():
+            z_new, ok_new = reread(np.flatnonzero(moved))
+            z_next[moved] = np.asarray(z_new)[moved]
+            ok[moved] &= np.asarray(ok_new, bool)[moved]  # the new target may be out of sight
+        self.observe(z_next, ok)
+        self.has_prev &= ok
+
     def launch(self) -> None:
         """Start the world models' gradient step in the background (overlapping the env step)."""
         self.model.launch()

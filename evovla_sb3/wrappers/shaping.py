@@ -28,6 +28,7 @@ from evovla_sb3.rewards.poe import POEConfig
 from evovla_sb3.rewards.sar import SARConfig
 from evovla_sb3.rewards.shaping import TERM_KEYS, check_rho, combine
 from evovla_sb3.rewards.terms import CuriosityTerm, ProgressTerm, StageTerm, relative_pose_batch
+from evovla_sb3.rewards.threads import REWARD_THREADS
 from evovla_sb3.wrappers.observation import (
     add_keys,
     extend_space,
@@ -67,6 +68,8 @@ class StageAlignedReward(gym.Wrapper, gym.utils.RecordConstructorArgs):
         image_provider: where frames come from (default: the ``image`` and ``wrist_image``
             observation keys, as many as the scorer reads).
         config: :class:`~evovla_sb3.rewards.sar.SARConfig`.
+        threads: torch intra-op threads of the scorer call, int >= 1 or None (torch's setting;
+            :mod:`~evovla_sb3.rewards.threads`).
 
     Example:
         >>> from evovla_sb3.envs import make_env
@@ -87,6 +90,7 @@ class StageAlignedReward(gym.Wrapper, gym.utils.RecordConstructorArgs):
         dictionary,
         image_provider: ImageProvider | None = None,
         config: SARConfig | None = None,
+        threads: int | None = REWARD_THREADS,
     ) -> None:
         gym.utils.RecordConstructorArgs.__init__(
             self,
@@ -94,6 +98,7 @@ class StageAlignedReward(gym.Wrapper, gym.utils.RecordConstructorArgs):
             dictionary=dictionary,
             image_provider=image_provider,
             config=config,
+            threads=threads,
         )
         gym.Wrapper.__init__(self, env)
         self.images = image_provider or ObservationImageProvider(
@@ -101,7 +106,7 @@ class StageAlignedReward(gym.Wrapper, gym.utils.RecordConstructorArgs):
         )
         self.images.bind(env)
         self.images.check(env.observation_space)
-        self.term = StageTerm(scorer, dictionary, 1, config)
+        self.term = StageTerm(scorer, dictionary, 1, config, threads=threads)
         self.stage_targets = self.term.targets
         self.stage_scorer = scorer
         text = getattr(env.unwrapped, "instruction", None) or dictionary.task_description
@@ -155,6 +160,8 @@ class PoseCuriosity(gym.Wrapper, gym.utils.RecordConstructorArgs):
         pose_provider: where poses come from (default: our tasks' simulator).
         config: :class:`~evovla_sb3.rewards.poe.POEConfig` (``action_dim`` is set from the env).
         seed: seeds the world models.
+        device: torch device of the world models.
+        threads: their torch intra-op threads, int >= 1 or None (torch's setting).
 
     Example:
         >>> from evovla_sb3.envs import make_env
@@ -171,16 +178,19 @@ class PoseCuriosity(gym.Wrapper, gym.utils.RecordConstructorArgs):
         pose_provider: PoseProvider | None = None,
         config: POEConfig | None = None,
         seed: int = 0,
+        device: str = "cpu",
+        threads: int | None = REWARD_THREADS,
     ) -> None:
         gym.utils.RecordConstructorArgs.__init__(
-            self, pose_provider=pose_provider, config=config, seed=seed
-        )
+            self, pose_provider=pose_provider, config=config, seed=seed, device=device,
+            threads=threads,
+        )  # fmt: skip
         gym.Wrapper.__init__(self, env)
         self.poses = pose_provider or default_pose_provider(env)
         self.poses.bind(env)
         action_dim = int(np.prod(env.action_space.shape))
         config = (config or POEConfig()).replace(action_dim=action_dim)
-        self.term = CuriosityTerm(1, config, seed=seed)
+        self.term = CuriosityTerm(1, config, seed=seed, device=device, threads=threads)
         self._targets = _stage_targets(env)
 
     def _target(self, info: dict, key: str) -> str | None:
@@ -210,10 +220,12 @@ class PoseCuriosity(gym.Wrapper, gym.utils.RecordConstructorArgs):
         info["reward_curiosity"] = float(out["r_cur"][0])
         info["reward_progress_base"] = float(out["r_base"][0])
         info["poe_loss"] = float(out["loss_forward"])
-        if info.get("stage_advanced"):
-            z_next, seen = self._z(obs, info, self._target(info, "stage"))
-        self.term.has_prev &= seen
-        self.term.observe(z_next, seen)
+        self.term.begin_next(
+            z_next,
+            seen,
+            [bool(info.get("stage_advanced"))],
+            lambda rows: self._z(obs, info, self._target(info, "stage")),
+        )
         self.term.launch()  # the world models' gradient step overlaps what runs next
         return obs, reward, terminated, truncated, info
 
@@ -231,6 +243,8 @@ class MemoryGatedProgress(gym.Wrapper, gym.utils.RecordConstructorArgs):
         config: :class:`~evovla_sb3.rewards.memory.MemoryConfig` (``input_dim`` is set from
             the scorer).
         seed: seeds the memory's weights.
+        device: torch device of the memory.
+        threads: its torch intra-op threads, int >= 1 or None (torch's setting).
 
     Example:
         >>> env = MemoryGatedProgress(StageAlignedReward(base_env, scorer, dictionary))
@@ -239,8 +253,17 @@ class MemoryGatedProgress(gym.Wrapper, gym.utils.RecordConstructorArgs):
         False
     """
 
-    def __init__(self, env: gym.Env, config: MemoryConfig | None = None, seed: int = 0) -> None:
-        gym.utils.RecordConstructorArgs.__init__(self, config=config, seed=seed)
+    def __init__(
+        self,
+        env: gym.Env,
+        config: MemoryConfig | None = None,
+        seed: int = 0,
+        device: str = "cpu",
+        threads: int | None = REWARD_THREADS,
+    ) -> None:
+        gym.utils.RecordConstructorArgs.__init__(
+            self, config=config, seed=seed, device=device, threads=threads
+        )
         gym.Wrapper.__init__(self, env)
         try:
             scorer = env.get_wrapper_attr("stage_scorer")
@@ -250,7 +273,7 @@ class MemoryGatedProgress(gym.Wrapper, gym.utils.RecordConstructorArgs):
                 "is the memory's input): wrap the env with StageAlignedReward first"
             ) from exc
         config = (config or MemoryConfig()).replace(input_dim=int(scorer.embed_dim))
-        self.term = ProgressTerm(1, config, seed=seed)
+        self.term = ProgressTerm(1, config, seed=seed, device=device, threads=threads)
         self.observation_space = extend_space(
             env.observation_space, memory_spaces(config.top_k, config.dim)
         )

@@ -51,11 +51,12 @@ def shape_env(
         ['image', 'instruction', 'memory']
     """
     cfg = config if config is not None else ShapingConfig()
-    env = StageAlignedReward(env, scorer, dictionary, image_provider, cfg.sar)
+    threads, device = cfg.torch_threads, cfg.device
+    env = StageAlignedReward(env, scorer, dictionary, image_provider, cfg.sar, threads=threads)
     if cfg.poe is not None:
-        env = PoseCuriosity(env, pose_provider, cfg.poe, seed=cfg.seed)
+        env = PoseCuriosity(env, pose_provider, cfg.poe, cfg.seed, device, threads)
     if cfg.memory is not None:
-        env = MemoryGatedProgress(env, cfg.memory, seed=cfg.seed)
+        env = MemoryGatedProgress(env, cfg.memory, cfg.seed, device, threads)
     if cfg.exploration_budget is not None:
         env = CappedExploration(env, cfg.exploration_budget)
     env = IntrinsicReward(env, cfg.rho)
