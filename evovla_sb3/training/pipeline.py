@@ -27,6 +27,7 @@ count, shaping states, RNG states and the history continue; episodes in progress
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import time
@@ -268,7 +269,7 @@ def _prepare(
 
 # ------------------------------------------------------------------------------ the run
 class _Run:
-    """State shared by the phases of one run (kept small: the steps are in run_training)."""
+    """State shared by the phases of one run (the phases are the functions after run_training)."""
 
     def __init__(self, config, out, console, history, prepared, stats, shaping_config, source):
         self.config, self.out, self.console = config, out, console
@@ -325,22 +326,34 @@ class _Run:
             self.shipped_evaluator = load_default_evaluator(cfg.task)
         return self.shipped_evaluator
 
+    def make_venv(self, n_envs: int, vec_env: str = "dummy"):
+        """Policy envs of this run (its task, images, normalization, shaping, source)."""
+        cfg, prepared = self.config, self.prepared
+        return make_venv(
+            cfg.task,
+            n_envs,
+            cfg.image_size,
+            self.stats,
+            self.shaping_config,
+            prepared.evaluator,
+            prepared.dictionary,
+            cfg.max_episode_steps,
+            self.source,
+            cfg.privileged,
+            vec_env=vec_env,
+        )
+
+    def make_training_venv(self):
+        """PPO's envs: ``n_envs`` of them, where ``vec_env`` says."""
+        return self.make_venv(self.config.n_envs, self.config.vec_env)
+
     def evaluate(self, episodes: int, label: str) -> dict:
         from evovla_sb3.rewards.sar import SARConfig
 
         if self.eval_venv is None:
             cfg = self.config
-            self.eval_venv = make_venv(
-                cfg.task,
-                min(cfg.n_envs, max(episodes, cfg.periodic_eval_episodes)),
-                cfg.image_size,
-                self.stats,
-                self.shaping_config,
-                self.prepared.evaluator,
-                self.prepared.dictionary,
-                cfg.max_episode_steps,
-                self.source,
-                cfg.privileged,
+            self.eval_venv = self.make_venv(
+                min(cfg.n_envs, max(episodes, cfg.periodic_eval_episodes))
             )
         train_shaping = shaping_of(self.venv)
         if train_shaping is not None:  # the eval shaping starts from the training weights
@@ -410,13 +423,17 @@ def run_training(
 ) -> dict:
     """Run ``evovla train``; returns the report (also written to ``out/report.json``).
 
+    The phases, each a function below: the inputs (:func:`_inputs`: restored from the bundle
+    to resume, else prepared into the cache), the model (:func:`_resumed_model` or
+    :func:`_new_model`), the warm start and the BC-only evaluation (:func:`_warm_start`), PPO
+    (:func:`_learn`), the final evaluation (:func:`_final_evaluation`) and the outputs
+    (:func:`_write_outputs`).
+
     ``source`` replaces the simulator envs (see the module docstring); ``init_from`` is a
     bundle whose policy weights the new policy starts from (same backbone and sizes).
 
     Raises (before any work): ConfigError, TrainInputError, BundleError, DemosError.
     """
-    import torch as th
-
     console = console or Console(stderr=True)
     out, cache = Path(out), cache_root(cache)
     bundle = validate_run(config, out, resume, source)
@@ -426,124 +443,145 @@ def run_training(
         _check_same_policy(init_bundle, config)
     out.mkdir(parents=True, exist_ok=True)
     clean_partial(out / "checkpoints")
-    if bundle is not None:
-        history = bundle.history
-        stats = bundle.stats
-        shaping_config = bundle.shaping_config
-        stage_map = {int(k): int(v) for k, v in (bundle.meta.get("hr_stage_map") or {}).items()}
-        demos_dir = bundle.meta.get("demos_dir")
-        prepared = Prepared(
-            Path(demos_dir) if demos_dir else None,
-            bundle.load_dictionary(),
-            bundle.load_evaluator(config.device if config.device != "auto" else "cpu"),
-            stage_map or None,
-            bundle.meta.get("hr_stage_map_source", "identity"),
-        )
-        console.print(f"resuming from {bundle.path} (step {bundle.step})", highlight=False)
-    else:
+    run = _Run(config, out, console, *_inputs(config, bundle, cache, console, source), source)
+    run.venv = run.make_training_venv()
+    try:
+        if bundle is not None:
+            _resumed_model(run, bundle)
+        else:
+            _new_model(run, init_bundle)
+            _warm_start(run, cloned=clones(config) or init_bundle is not None)
+        _learn(run, bundle is not None)
+        final = _final_evaluation(run)
+        return _write_outputs(run, final, resumed=bundle is not None)
+    finally:
+        run.venv.close()
+        if run.eval_venv is not None:
+            run.eval_venv.close()
+
+
+@contextlib.contextmanager
+def _timed(run: _Run, phase: str):
+    """Add the block's wall time to ``history["phases"][phase]``."""
+    t0 = time.perf_counter()
+    try:
+        yield
+    finally:
+        run.history["phases"][phase] += time.perf_counter() - t0
+
+
+def _inputs(config, bundle, cache, console, source) -> tuple:
+    """``(history, prepared, stats, shaping_config)``: the bundle's to resume, else new ones
+    with the demos, dictionary and evaluator prepared into the cache."""
+    if bundle is None:
         from evovla_sb3.data.stats import load_task_stats
 
         history = new_history()
-        stats = load_task_stats(config.task)
-        shaping_config = shaping_config_for(config)
         edits = source.scene_edits if source is not None else ()
         prepared = prepare(config, cache, console, history["phases"], edits)
-    run = _Run(config, out, console, history, prepared, stats, shaping_config, source)
-    phases = history["phases"]
-    run.venv = make_venv(
-        config.task,
-        config.n_envs,
-        config.image_size,
-        stats,
-        shaping_config,
-        prepared.evaluator,
-        prepared.dictionary,
-        config.max_episode_steps,
-        source,
-        config.privileged,
-        vec_env=config.vec_env,
+        return history, prepared, load_task_stats(config.task), shaping_config_for(config)
+    stage_map = {int(k): int(v) for k, v in (bundle.meta.get("hr_stage_map") or {}).items()}
+    demos_dir = bundle.meta.get("demos_dir")
+    prepared = Prepared(
+        Path(demos_dir) if demos_dir else None,
+        bundle.load_dictionary(),
+        bundle.load_evaluator(config.device if config.device != "auto" else "cpu"),
+        stage_map or None,
+        bundle.meta.get("hr_stage_map_source", "identity"),
     )
-    try:
-        if bundle is not None:
-            run.model = bundle.load_model(env=run.venv, device=config.device)
-            act_through_executor(run)
-            run.model.tensorboard_log = str(out / "tb")
-            restore_shaping(shaping_of(run.venv), bundle.shaping_state(), episodes=True)
-            anchor = bundle.anchor_state()
-            start_fine_tuning(run, anchor is not None or clones(config), anchor)
-            restore_rng(bundle.rng_state())
-            run.venv.seed(config.seed + TRAIN_SEED_OFFSET + run.model.num_timesteps)
-        else:
-            run.model = build_model(config, run.venv, out)
-            if init_bundle is not None:
-                start = init_bundle.load_model(device=config.device)
-                run.model.policy.load_state_dict(start.policy.state_dict())
-                if not clones(config):  # BC sets it after cloning; here the bundle is the clone
-                    from evovla_sb3.training.bc import set_log_std
+    console.print(f"resuming from {bundle.path} (step {bundle.step})", highlight=False)
+    return bundle.history, prepared, bundle.stats, bundle.shaping_config
 
-                    set_log_std(run.model.policy, config.bc_log_std)
-                # the shaping's world models and memory as the clone was trained beside them
-                # (the memory's tokens are policy inputs)
-                # (BundleError when the bundle's shaping has other world models or memory)
-                if shaping_config is not None:
-                    restore_shaping(
-                        shaping_of(run.venv), init_bundle.shaping_state(), episodes=False
-                    )
-                history["init_from"] = str(init_bundle.path)
-            run.venv.seed(config.seed + TRAIN_SEED_OFFSET)
-            t0 = time.perf_counter()
-            if clones(config):
-                warm_start(run, console)
-            phases["bc"] += time.perf_counter() - t0
-            act_through_executor(run)  # after DAgger, which acts on the plain envs
-            start_fine_tuning(run, clones(config) or init_bundle is not None)
-            t0 = time.perf_counter()
-            warm = clones(config)
-            label = "BC only" if warm else "initial"
-            first = run.evaluate(
-                config.bc_eval_episodes if warm else config.periodic_eval_episodes, label
-            )
-            phases["eval"] += time.perf_counter() - t0
-            history["evals"].append(first)
-            if warm:
-                history["bc"]["bc_only"] = first
-            run.checkpoint()
-        _learn(run, bundle is not None)
-        t0 = time.perf_counter()
-        bc_only = history["bc"].get("bc_only")
+
+def _resumed_model(run: _Run, bundle) -> None:
+    """The bundle's model, shaping state, clone anchor and RNG states, acting as it did."""
+    config = run.config
+    run.model = bundle.load_model(env=run.venv, device=config.device)
+    act_through_executor(run)
+    run.model.tensorboard_log = str(run.out / "tb")
+    restore_shaping(shaping_of(run.venv), bundle.shaping_state(), episodes=True)
+    anchor = bundle.anchor_state()
+    start_fine_tuning(run, anchor is not None or clones(config), anchor)
+    restore_rng(bundle.rng_state())
+    run.venv.seed(config.seed + TRAIN_SEED_OFFSET + run.model.num_timesteps)
+
+
+def _new_model(run: _Run, init_bundle) -> None:
+    """A new DualValuePPO; with ``init_from``, the bundle's policy weights and shaping state."""
+    config = run.config
+    run.model = build_model(config, run.venv, run.out)
+    if init_bundle is not None:
+        start = init_bundle.load_model(device=config.device)
+        run.model.policy.load_state_dict(start.policy.state_dict())
+        if not clones(config):  # BC sets it after cloning; here the bundle is the clone
+            from evovla_sb3.training.bc import set_log_std
+
+            set_log_std(run.model.policy, config.bc_log_std)
+        # the shaping's world models and memory as the clone was trained beside them (the
+        # memory's tokens are policy inputs; BundleError when the bundle's shaping differs)
+        if run.shaping_config is not None:
+            restore_shaping(shaping_of(run.venv), init_bundle.shaping_state(), episodes=False)
+        run.history["init_from"] = str(init_bundle.path)
+    run.venv.seed(config.seed + TRAIN_SEED_OFFSET)
+
+
+def _warm_start(run: _Run, cloned: bool) -> None:
+    """BC with its DAgger rounds (when the method clones), then PPO's fine-tuning setup, the
+    BC-only (or initial) evaluation and the step-0 bundle."""
+    config, history = run.config, run.history
+    warm = clones(config)
+    with _timed(run, "bc"):
+        if warm:
+            warm_start(run, run.console)
+    act_through_executor(run)  # after DAgger, which acts on the plain envs
+    start_fine_tuning(run, cloned)
+    with _timed(run, "eval"):
+        episodes = config.bc_eval_episodes if warm else config.periodic_eval_episodes
+        first = run.evaluate(episodes, "BC only" if warm else "initial")
+    history["evals"].append(first)
+    if warm:
+        history["bc"]["bc_only"] = first
+    run.checkpoint()
+
+
+def _final_evaluation(run: _Run) -> dict:
+    """The final evaluation on ``eval_episodes`` held-out seeds (the BC-only one when PPO took
+    no step and it ran the same seeds)."""
+    config = run.config
+    bc_only = run.history["bc"].get("bc_only")
+    with _timed(run, "eval"):
         if (
             run.model.num_timesteps == 0
             and bc_only is not None
             and bc_only["episodes"] == config.eval_episodes
         ):
-            # no PPO step was taken: the BC-only evaluation already ran this policy on the
-            # final evaluation's seeds
-            final = {**bc_only, "label": "final"}
-        else:
-            final = run.evaluate(config.eval_episodes, "final")
-        phases["eval"] += time.perf_counter() - t0
-        history["final"] = final
-        history["resumed"] = bool(history.get("resumed")) or bundle is not None
-        final_bundle = out / "final"
-        report = build_report(
-            history,
-            final,
-            config.to_dict(),
-            run.model.num_timesteps,
-            {
-                "final_bundle": str(final_bundle),
-                "resumed": history["resumed"],
-                "torch_threads": th.get_num_threads(),
-            },
-        )
-        report["figures"] = [str(p) for p in write_figures(report, out)]
-        write_evaluations([*history["evals"], final], config.periodic_eval_episodes, out)
-        write_report(report, out)
-        run.checkpoint(final_bundle)
-    finally:
-        run.venv.close()
-        if run.eval_venv is not None:
-            run.eval_venv.close()
+            return {**bc_only, "label": "final"}
+        return run.evaluate(config.eval_episodes, "final")
+
+
+def _write_outputs(run: _Run, final: dict, resumed: bool) -> dict:
+    """report.json, its figures, evaluations.npz and the final bundle; returns the report."""
+    import torch as th
+
+    history, out = run.history, run.out
+    history["final"] = final
+    history["resumed"] = bool(history.get("resumed")) or resumed
+    final_bundle = out / "final"
+    report = build_report(
+        history,
+        final,
+        run.config.to_dict(),
+        run.model.num_timesteps,
+        {
+            "final_bundle": str(final_bundle),
+            "resumed": history["resumed"],
+            "torch_threads": th.get_num_threads(),
+        },
+    )
+    report["figures"] = [str(p) for p in write_figures(report, out)]
+    write_evaluations([*history["evals"], final], run.config.periodic_eval_episodes, out)
+    write_report(report, out)
+    run.checkpoint(final_bundle)
     return report
 
 

@@ -192,23 +192,9 @@ def _labelled_venv(run):
     starting from the training shaping's weights."""
     from stable_baselines3.common.vec_env import DummyVecEnv
 
-    from evovla_sb3.training.envs import make_venv
-
     if isinstance(run.venv.unwrapped, DummyVecEnv):
         return run.venv
-    config, prepared = run.config, run.prepared
-    twin = make_venv(
-        config.task,
-        config.n_envs,
-        config.image_size,
-        run.stats,
-        run.shaping_config,
-        prepared.evaluator,
-        prepared.dictionary,
-        config.max_episode_steps,
-        run.source,
-        config.privileged,
-    )
+    twin = run.make_venv(run.config.n_envs)
     if shaping_of(twin) is not None:
         copy_shaping_weights(shaping_of(run.venv), shaping_of(twin))
     return twin
