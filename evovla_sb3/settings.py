@@ -21,6 +21,7 @@ Example::
 
 from __future__ import annotations
 
+import copy
 import json
 import types
 import typing
@@ -224,7 +225,7 @@ def parse_override(text: str) -> tuple[list[str], Any]:
 
 def apply_overrides(data: dict, overrides: Iterable[str]) -> dict:
     """A copy of ``data`` with each ``KEY=VALUE`` of ``overrides`` set (dotted keys nest)."""
-    out = json.loads(json.dumps(data))
+    out = copy.deepcopy(data)
     for text in overrides:
         path, value = parse_override(text)
         table = out
