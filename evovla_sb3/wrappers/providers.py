@@ -322,11 +322,13 @@ class PosesInInfo(gym.Wrapper):
         self._reader = DiscoversePoseProvider(env)  # MissingPoseError: not one of our tasks
 
     def _poses(self) -> dict[str, np.ndarray]:
-        out = {}
-        for name in self.env.unwrapped.object_names:
-            (ee_pos, ee_quat), (pos, quat) = self._reader(None, {}, name)
-            out.setdefault("ee", np.concatenate([ee_pos, ee_quat]))
-            out[name] = np.concatenate([pos, quat])
+        # on every env step: the TCP pose once, then each object's 7 qpos entries
+        base = self.env.unwrapped
+        (ee_pos, ee_quat), _ = self._reader(None, {}, None)
+        out = {"ee": np.concatenate([ee_pos, ee_quat])}
+        for name in base.object_names:
+            adr = base.physics.free_qpos[name]
+            out[name] = base.data.qpos[adr : adr + 7].copy()
         return out
 
     def reset(self, **kwargs):
