@@ -1,18 +1,25 @@
-"""DualValuePPO: SB3 equivalence at rho = 0, GAE per stream by hand, bootstraps, refusals."""
+"""DualValuePPO: SB3 equivalence at rho = 0, GAE per stream by hand, bootstraps, refusals, and
+the SB3 behaviour its hooks rely on."""
 
 from __future__ import annotations
 
+from importlib.metadata import version
+from pathlib import Path
+
 import numpy as np
 import pytest
+import tomllib
 import torch as th
 from gymnasium import spaces
+from packaging.requirements import Requirement
 from stable_baselines3 import PPO
 from stable_baselines3.common.buffers import RolloutBuffer
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor, VecNormalize
 from test_policy import SMALL, FakeDictEnv
 
-from evovla_sb3.algos import DualRolloutBuffer, DualValuePPO
+from evovla_sb3.algos import DualRolloutBuffer, DualValuePPO, gae
 from evovla_sb3.algos.dual_ppo import NotDualPolicyError, RewardNormalizationError
 from evovla_sb3.errors import InvalidConfigError
 from evovla_sb3.policies import EvoVLAPolicy
@@ -381,3 +388,132 @@ def test_normalize_advantage_decides_the_policy_loss_scale(normalize):
         assert abs(loss) < 1e-6 and abs(raw) > 0.1
     else:
         assert loss == pytest.approx(-raw, rel=1e-5)
+
+
+# ---------------------------------------------------------------------- what we rely on in SB3
+# DualValuePPO runs SB3's collect_rollouts unchanged and copies only PPO.train's loop
+# (evovla_sb3/algos/dual_ppo.py and rollout_hooks.py, module docs); these pin what that needs.
+def test_sb3_is_within_the_pinned_minor_version():
+    pyproject = tomllib.loads((Path(__file__).parents[1] / "pyproject.toml").read_text())
+    pins = [Requirement(r) for r in pyproject["project"]["dependencies"]]
+    (pin,) = [r for r in pins if r.name == "stable-baselines3"]
+    assert str(pin.specifier) == "<2.10,>=2.9"  # one minor version: the hooks below hold in it
+    assert pin.specifier.contains(version("stable-baselines3"))
+
+
+def test_sb3_collect_rollouts_runs_unchanged():
+    assert DualValuePPO.collect_rollouts is OnPolicyAlgorithm.collect_rollouts
+
+
+class Spy:
+    """Wraps ``owner.name`` so that each call appends ``label`` to ``events`` first."""
+
+    def __init__(self, monkeypatch, events, owner, name, label):
+        method = getattr(owner, name)
+        monkeypatch.setattr(owner, name, lambda *a, **k: events.append(label) or method(*a, **k))
+
+
+def test_sb3_rollout_loop_calls_the_hooks_once_per_step_in_the_order_relied_on(monkeypatch):
+    # both envs time out after 5 steps: SB3 bootstraps them with predict_values at steps 4, 9
+    envs = [FakeDictEnv(max_steps=5, terminate_at=None, reward_i=0.5) for _ in range(2)]
+    model = model_of(DualValuePPO, venv_of(*envs), n_steps=12)
+    events, buffer, policy = [], model.rollout_buffer, model.policy
+    for owner, name, label in [
+        (policy, "forward", "forward"),
+        (policy, "predict_values", "values"),
+        (buffer, "stage_step", "stage"),
+        (buffer, "add", "add"),
+        (buffer, "compute_returns_and_advantage", "compute"),
+    ]:
+        Spy(monkeypatch, events, owner, name, label)
+    collect(model)
+    expected = []
+    for step in range(12):
+        timeouts = 2 if step in (4, 9) else 0
+        expected += ["forward", "stage", *["values"] * timeouts, "add"]
+    assert events == [*expected, "values", "compute"]
+
+
+def test_sb3_buffer_gets_each_steps_intrinsic_value_and_the_last_ones():
+    model = model_of(DualValuePPO, venv_of(FakeDictEnv(reward_i=0.5), FakeDictEnv()), n_steps=16)
+    buffer = collect(model)
+    # V_i of each stored observation: what the step's forward kept, before the timeouts' calls
+    obs = {k: th.as_tensor(v.reshape(-1, *v.shape[2:])) for k, v in buffer.observations.items()}
+    with th.no_grad():
+        v_e, v_i = model.policy.predict_values_dual(obs)
+        last_e, last_i = model.policy.predict_values_dual(
+            model.policy.obs_to_tensor(model._last_obs)[0]
+        )
+    np.testing.assert_allclose(buffer.values.reshape(-1), v_e.numpy().ravel(), atol=1e-6)
+    np.testing.assert_allclose(buffer.values_intrinsic.reshape(-1), v_i.numpy().ravel(), atol=1e-6)
+    # and the intrinsic GAE closed the rollout with V_i of the observation after it
+    dones = model._last_episode_starts
+    expected = gae(buffer.rewards_intrinsic, buffer.values_intrinsic, buffer.episode_starts,
+                   last_i.numpy().ravel(), dones, model.gamma, model.gae_lambda)  # fmt: skip
+    np.testing.assert_allclose(buffer.advantages_intrinsic, expected, rtol=1e-5, atol=1e-6)
+    assert not np.allclose(last_i.numpy(), last_e.numpy())  # a V_e in its place would show
+
+
+def test_kept_extra_outputs_leave_what_sb3_reads_unchanged():
+    model = model_of(DualValuePPO, venv_of(FakeDictEnv(), FakeDictEnv()), n_steps=8)
+    policy = model.policy
+    obs = policy.obs_to_tensor(model.env.reset())[0]
+    with th.no_grad():
+        policy.keep_extra_outputs(False)
+        th.manual_seed(0)
+        sb3 = (*policy(obs), policy.predict_values(obs))
+        policy.keep_extra_outputs()
+        th.manual_seed(0)
+        kept = policy(obs)
+        chunk = policy.take_last_chunk()
+        assert th.equal(policy.last_values_intrinsic, policy.predict_values_dual(obs)[1])
+        kept = (*kept, policy.predict_values(obs))
+        assert all(th.equal(a, b) for a, b in zip(sb3, kept, strict=True))
+        np.testing.assert_allclose(chunk, policy.predict_action_chunk(obs), atol=1e-6)
+    assert policy.take_last_chunk() is None  # each chunk serves one env step
+
+
+def test_sb3_ppo_keeps_its_own_policy_calls():
+    # the extra outputs are DualValuePPO's: under SB3's PPO the policy's calls are SB3's
+    model = model_of(PPO, venv_of(FakeDictEnv()), n_steps=8)
+    collect(model)
+    assert model.policy.last_values_intrinsic is None and model.policy.take_last_chunk() is None
+
+
+def test_sb3_callbacks_of_every_kind_still_run_after_dual_streams():
+    seen = []
+    record = RecordInfos()
+    model = model_of(DualValuePPO, venv_of(FakeDictEnv(reward_i=0.5)), n_steps=8)
+    model.learn(8, callback=[record])
+    model.learn(8, callback=lambda local_vars, global_vars: seen.append(1) is None)
+    assert len(record.steps) == 8 and all("reward_intrinsic" in i[0] for i in record.steps)
+    assert len(seen) >= 8
+    model.learn(8, callback=None)  # and none
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        dict(),
+        # value clipping, raw advantages, and an approx-KL early stop within the first epoch
+        dict(clip_range_vf=0.1, normalize_advantage=False, target_kl=1e-3, learning_rate=3e-3),
+    ],
+)
+def test_rho_zero_update_is_sb3_ppos_bit_for_bit(kwargs):
+    # the copied loop of PPO.train: with rho = 0, no V_i loss and no lever, the same weights
+    same = dict(gamma=0.99, learning_rate=3e-4, ent_coef=0.01, n_epochs=2) | kwargs
+    ppo = model_of(PPO, venv_of(FakeDictEnv(max_steps=6), FakeDictEnv(max_steps=6)), **same)
+    dual = model_of(DualValuePPO, venv_of(FakeDictEnv(max_steps=6), FakeDictEnv(max_steps=6)),
+                    rho=0.0, vf_coef_intrinsic=0.0, **same)  # fmt: skip
+    dual.policy.load_state_dict(ppo.policy.state_dict())
+    for model in (ppo, dual):
+        collect(model)
+        np.random.seed(3)  # noqa: NPY002  (SB3's minibatch permutation)
+        model.train()
+    if "target_kl" in kwargs:  # it stopped early: fewer steps than 2 epochs of 6 minibatches
+        assert ppo.policy.optimizer.state[ppo.policy.log_std]["step"] < 12
+    after = dual.policy.state_dict()
+    for name, value in ppo.policy.state_dict().items():
+        assert th.equal(value, after[name]), name
+    for key in ("train/loss", "train/value_loss", "train/approx_kl", "train/clip_fraction"):
+        assert ppo.logger.name_to_value[key] == dual.logger.name_to_value[key], key

@@ -11,6 +11,13 @@ callbacks) sees the extrinsic critic. Added: ``rewards_intrinsic``, ``values_int
 with each stream's GAE computed by the same recursion as SB3's ``RolloutBuffer`` (so with
 rho = 0, ``advantages`` and ``returns`` equal SB3's bit for bit). ``r_i`` is stored as the
 shaping wrapper reports it, unweighted: rho is applied once, here, in the advantage.
+
+SB3's ``collect_rollouts`` fills the buffer with its own calls, which carry V_e and the env's
+reward only (:mod:`evovla_sb3.algos.rollout_hooks`): before each ``add`` DualValuePPO's hook
+stages the step's r_e, r_i and V_i (:meth:`~DualRolloutBuffer.stage_step`), and
+``compute_returns_and_advantage`` reads V_i of the observation after the rollout from ``policy``
+(its ``last_values_intrinsic``, left by the ``predict_values`` call SB3 makes just before) and
+rho from ``rho``, both set by that hook. Called directly, the buffer takes them as arguments.
 """
 
 from __future__ import annotations
@@ -82,6 +89,11 @@ class _DualMixin:
     """What both dual buffers add to their SB3 base: storage, GAE per stream, sampling."""
 
     _extra = ("values_intrinsic", "advantages_intrinsic", "returns_intrinsic", "anchor")
+    #: defaults of compute_returns_and_advantage: the advantage's rho, and the policy whose
+    #: ``last_values_intrinsic`` is V_i of the observation after the rollout (None: zeros)
+    rho: float = 0.0
+    policy = None
+    _staged: tuple | None = None
 
     def reset(self) -> None:
         shape = (self.buffer_size, self.n_envs)
@@ -90,8 +102,20 @@ class _DualMixin:
         self.returns_intrinsic = np.zeros(shape, dtype=np.float32)
         self.advantages_extrinsic = np.zeros(shape, dtype=np.float32)
         self.advantages_intrinsic = np.zeros(shape, dtype=np.float32)
-        self.anchor = np.zeros((*shape, 0), dtype=np.float32)  # DualValuePPO._anchor_rollout
+        self.anchor = np.zeros((*shape, 0), dtype=np.float32)  # DualValuePPO.fill_anchor
+        self._staged = None
         super().reset()
+
+    def stage_step(
+        self,
+        reward_extrinsic: np.ndarray,
+        reward_intrinsic: np.ndarray,
+        value_intrinsic: th.Tensor | None,
+    ) -> None:
+        """This step's r_e and r_i (each bootstrapped at timeouts) and V_i, for the next
+        :meth:`add`, which stores them in place of its ``reward`` (the env's, plus
+        ``gamma V_e`` at timeouts: SB3's) and of its defaults for r_i and V_i."""
+        self._staged = (reward_extrinsic, reward_intrinsic, value_intrinsic)
 
     def add(  # type: ignore[override]
         self,
@@ -106,9 +130,12 @@ class _DualMixin:
     ) -> None:
         """SB3's ``add`` (``reward`` is r_e, ``value`` V_e) plus this step's r_i and V_i.
 
-        ``reward_intrinsic`` / ``value_intrinsic`` default to zeros (plain PPO data). The clone
-        anchor's chunks (``anchor``) are filled for the whole rollout once it is collected.
+        ``reward_intrinsic`` / ``value_intrinsic`` default to zeros (plain PPO data); a step
+        staged with :meth:`stage_step` replaces ``reward`` and both. The clone anchor's chunks
+        (``anchor``) are filled for the whole rollout once it is collected.
         """
+        if self._staged is not None:
+            (reward, reward_intrinsic, value_intrinsic), self._staged = self._staged, None
         pos = self.pos  # super().add advances it
         super().add(obs, action, reward, episode_start, value, log_prob)
         if reward_intrinsic is not None:
@@ -121,16 +148,21 @@ class _DualMixin:
         last_values: th.Tensor,
         dones: np.ndarray,
         last_values_intrinsic: th.Tensor | None = None,
-        rho: float = 0.0,
+        rho: float | None = None,
     ) -> None:
         """Per-stream GAE and TD(lambda) returns, then ``A = (1 - rho) A_e + rho A_i``.
 
         Args:
             last_values: V_e of the observation after the last step, one per env.
             dones: whether each env's last step ended its episode.
-            last_values_intrinsic: V_i of that observation (default zeros).
-            rho: intrinsic weight in [0, 1] (paper 0.6); 0 reproduces SB3's advantages.
+            last_values_intrinsic: V_i of that observation (default: the ``policy``'s
+                ``last_values_intrinsic``, zeros without one).
+            rho: intrinsic weight in [0, 1] (paper 0.6; default ``self.rho``); 0 reproduces
+                SB3's advantages.
         """
+        if last_values_intrinsic is None and self.policy is not None:
+            last_values_intrinsic = self.policy.last_values_intrinsic
+        rho = self.rho if rho is None else rho
         last_e = last_values.clone().cpu().numpy().flatten()
         if last_values_intrinsic is None:
             last_i = np.zeros_like(last_e)

@@ -22,7 +22,26 @@ fused trunk stay as BC left them, only the actor/critic MLPs, heads and log-std 
 follow the advantages of an untrained critic).
 Truncated episodes (``TimeLimit.truncated``) bootstrap both streams from their own critic at
 ``infos[i]["terminal_observation"]``, as SB3 does for its one. With rho = 0 and no intrinsic
-reward, the advantages and returns are SB3 PPO's exactly.
+reward, the advantages and returns are SB3 PPO's exactly, and with ``vf_coef_intrinsic = 0`` and
+no fine-tuning lever (anchor, warm-up, ``trainable="heads"``) so is the update.
+
+What is SB3's, what is ours (SB3 2.9.x, pinned ``>=2.9,<2.10``; tests/test_dual_ppo.py checks
+each point: the ``test_sb3_*`` tests and the bit-for-bit ones):
+
+* rollouts: SB3's ``collect_rollouts`` runs as is; three seams take the second stream out of
+  it (:mod:`evovla_sb3.algos.rollout_hooks`): the policy's extra outputs, the
+  :class:`~evovla_sb3.algos.rollout_hooks.DualStreams` callback (put first by
+  ``_init_callback``) and the dual buffer (``rollout_buffer_class``). Copied: SB3's timeout
+  test (8 lines, in ``DualStreams._on_step``), as SB3 bootstraps only its own reward array
+  and V_i needs the same steps.
+* the update: SB3's ``PPO.train`` is one method with no seam between ``evaluate_actions`` and
+  ``loss.backward()``, where our loss differs (V_i's value loss, the anchor, the warm-up
+  without the policy's terms). So its lines are copied, in SB3's order and as SB3 writes them:
+  ``_update`` holds the loop (41 lines: the learning-rate and clip-range schedules, epochs of
+  minibatches, the approx-KL early stop, zero_grad / backward / clip / step, SB3's log keys),
+  ``_loss`` the minibatch terms (17: discrete actions, advantage normalization, the clipped
+  surrogate, entropy, clip fraction, SB3's loss sum) and ``_value_loss`` the value clipping and
+  MSE (4), once for both critics. ``train`` around them (which parameters move) is ours.
 
 Example::
 
@@ -36,26 +55,25 @@ from __future__ import annotations
 import copy
 import math
 import numbers
+from collections import defaultdict
 from typing import Any, ClassVar
 
 import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3 import PPO
-from stable_baselines3.common.buffers import DictRolloutBuffer, RolloutBuffer
-from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.callbacks import BaseCallback, ConvertCallback
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.type_aliases import Schedule
-from stable_baselines3.common.utils import explained_variance, obs_as_tensor
+from stable_baselines3.common.type_aliases import MaybeCallback, Schedule
+from stable_baselines3.common.utils import explained_variance
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 from torch.nn import functional as F
 
 from evovla_sb3.algos.buffers import DictDualRolloutBuffer, DualRolloutBuffer
+from evovla_sb3.algos.rollout_hooks import DualStreams
 from evovla_sb3.algos.settings import TRAINABLE, PPOSettings
 from evovla_sb3.errors import EvoVLAError, InvalidConfigError
 from evovla_sb3.policies import DUAL_METHODS, EvoVLAPolicy
-from evovla_sb3.rewards.shaping import TERM_KEYS
-from evovla_sb3.wrappers.chunk import ensemble_of
 
 #: one default per setting: a hand-built DualValuePPO trains with a config's PPO values
 _DEFAULTS = PPOSettings()
@@ -199,6 +217,7 @@ class DualValuePPO(PPO):
                 "/ DictDualRolloutBuffer"
             )
         super()._setup_model()
+        self.policy.keep_extra_outputs()  # V_i of SB3's own forward / predict_values calls
 
     def _excluded_save_params(self) -> list[str]:
         # the anchor is a second policy: bundles store its weights apart (tensors only)
@@ -244,97 +263,14 @@ class DualValuePPO(PPO):
         super().set_env(env, force_reset)
 
     # ------------------------------------------------------------------ rollouts
-    def collect_rollouts(
-        self,
-        env: VecEnv,
-        callback: BaseCallback,
-        rollout_buffer: RolloutBuffer | DictRolloutBuffer,
-        n_rollout_steps: int,
-    ) -> bool:
-        """SB3's ``collect_rollouts`` with both streams: r_e, r_i, V_e, V_i into the buffer."""
-        assert self._last_obs is not None, "No previous observation was provided"
-        self.policy.set_training_mode(False)
-        n_steps = 0
-        rollout_buffer.reset()
-        if self.use_sde:
-            self.policy.reset_noise(env.num_envs)
-        callback.on_rollout_start()
-        # the temporal ensemble's chunk rows come from this loop's forward pass (no second one)
-        executor = ensemble_of(env, self.policy)
-        term_sums: dict[str, float] = {}
-        term_counts: dict[str, int] = {}
+    def _init_callback(self, callback: MaybeCallback, progress_bar: bool = False) -> BaseCallback:
+        # SB3's collect_rollouts runs unchanged; DualStreams, first, takes the second stream out
+        # of it at each step (rollout_hooks). SB3 converts the rest as it always does.
+        callbacks = callback if isinstance(callback, list) else [callback]
+        callbacks = [c if isinstance(c, BaseCallback) else ConvertCallback(c) for c in callbacks]
+        return super()._init_callback([DualStreams(), *callbacks], progress_bar)
 
-        while n_steps < n_rollout_steps:
-            if self.use_sde and self.sde_sample_freq > 0 and n_steps % self.sde_sample_freq == 0:
-                self.policy.reset_noise(env.num_envs)
-            with th.no_grad():
-                obs_tensor = obs_as_tensor(self._last_obs, self.device)
-                actions, values, values_i, log_probs, *chunk = self.policy.forward_dual(
-                    obs_tensor, chunk=executor is not None
-                )
-            if executor is not None:
-                executor.provide_chunk(chunk[0].cpu().numpy())
-            actions = actions.cpu().numpy()
-            clipped_actions = actions
-            if isinstance(self.action_space, spaces.Box):
-                if self.policy.squash_output:
-                    clipped_actions = self.policy.unscale_action(clipped_actions)
-                else:
-                    clipped_actions = np.clip(
-                        actions, self.action_space.low, self.action_space.high
-                    )
-
-            new_obs, rewards, dones, infos = env.step(clipped_actions)
-            self.num_timesteps += env.num_envs
-            callback.update_locals(locals())
-            if not callback.on_step():
-                return False
-            self._update_info_buffer(infos, dones)
-            n_steps += 1
-            if isinstance(self.action_space, spaces.Discrete):
-                actions = actions.reshape(-1, 1)
-
-            rewards_e, rewards_i = self._split_rewards(rewards, infos, term_sums, term_counts)
-            # timeouts bootstrap each stream from its own critic (SB3 GitHub issue #633)
-            for idx, done in enumerate(dones):
-                if (
-                    done
-                    and infos[idx].get("terminal_observation") is not None
-                    and infos[idx].get("TimeLimit.truncated", False)
-                ):
-                    terminal_obs = self.policy.obs_to_tensor(infos[idx]["terminal_observation"])[0]
-                    with th.no_grad():
-                        terminal_e, terminal_i = self.policy.predict_values_dual(terminal_obs)
-                    rewards_e[idx] += self.gamma * terminal_e[0]
-                    rewards_i[idx] += self.gamma * terminal_i[0]
-
-            rollout_buffer.add(
-                self._last_obs,
-                actions,
-                rewards_e,
-                self._last_episode_starts,
-                values,
-                log_probs,
-                reward_intrinsic=rewards_i,
-                value_intrinsic=values_i,
-            )
-            self._last_obs = new_obs
-            self._last_episode_starts = dones
-
-        with th.no_grad():
-            values, values_i = self.policy.predict_values_dual(obs_as_tensor(new_obs, self.device))
-        if self.anchor_policy is not None:
-            self._anchor_rollout(rollout_buffer)
-        rollout_buffer.compute_returns_and_advantage(
-            last_values=values, dones=dones, last_values_intrinsic=values_i, rho=self.rho
-        )
-        for key, total in term_sums.items():
-            self.logger.record(f"rollout/{key}", total / max(term_counts[key], 1))
-        callback.update_locals(locals())
-        callback.on_rollout_end()
-        return True
-
-    def _anchor_rollout(self, buffer) -> None:
+    def fill_anchor(self, buffer) -> None:
         """The clone anchor's chunk at every observation of the rollout, in minibatches once
         the rollout is collected: the anchor only enters the update, and one forward per env
         step (n_envs frames each) cost ~10x the time per frame of a minibatch forward."""
@@ -353,31 +289,10 @@ class DualValuePPO(PPO):
                 rows.append(chunk.reshape(chunk.shape[0], -1).cpu().numpy())
         buffer.anchor = np.concatenate(rows).reshape(buffer.buffer_size, buffer.n_envs, -1)
 
-    @staticmethod
-    def _split_rewards(rewards, infos, term_sums: dict, term_counts: dict):
-        """``(r_e, r_i)`` float32 arrays from infos (env reward / 0 where absent); accumulates
-        the per-step sums of r_e, r_i and every other reward term present for logging."""
-        rewards_e = np.array(rewards, dtype=np.float32)
-        rewards_i = np.zeros_like(rewards_e)
-        for idx, info in enumerate(infos):
-            if "reward_extrinsic" in info:
-                rewards_e[idx] = info["reward_extrinsic"]
-            if "reward_intrinsic" in info:
-                rewards_i[idx] = info["reward_intrinsic"]
-            for key in TERM_KEYS[1:-1]:
-                if key in info:
-                    term_sums[key] = term_sums.get(key, 0.0) + float(info[key])
-                    term_counts[key] = term_counts.get(key, 0) + 1
-        for key, stream in (("reward_extrinsic", rewards_e), ("reward_intrinsic", rewards_i)):
-            term_sums[key] = term_sums.get(key, 0.0) + float(stream.sum())
-            term_counts[key] = term_counts.get(key, 0) + len(stream)
-        return rewards_e, rewards_i
-
     # ------------------------------------------------------------------ training
     def train(self) -> None:
-        """PPO's update with both value losses (SB3's ``train`` otherwise line for line), the
-        clone anchor, and only the ``trainable`` parameters moving (only the critics' during
-        the critic warm-up)."""
+        """One PPO update: SB3's loop (:meth:`_update`) on our loss (:meth:`_loss`), with only
+        the ``trainable`` parameters moving (only the critics' during the critic warm-up)."""
         warming = self.num_timesteps <= self.critic_warmup_steps
         scope = "critic" if warming else self.trainable
         moving = {id(p) for p in self._trainable_parameters(scope)}
@@ -385,70 +300,26 @@ class DualValuePPO(PPO):
         for param in frozen:
             param.requires_grad_(False)
         try:
-            self._train(warming)
+            self._update(warming)
         finally:
             for param in frozen:
                 param.requires_grad_(True)
 
-    def _train(self, warming: bool) -> None:
+    def _update(self, warming: bool) -> None:
+        # SB3 PPO.train's loop, copied (module doc: SB3 has no seam for the loss); only the
+        # call to self._loss and the logging of our own terms are not SB3's lines
         self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
         clip_range = self.clip_range(self._current_progress_remaining)
         clip_range_vf = None
         if self.clip_range_vf is not None:
             clip_range_vf = self.clip_range_vf(self._current_progress_remaining)
-        entropy_losses, pg_losses, clip_fractions = [], [], []
-        value_losses, value_losses_i, anchor_losses = [], [], []
-        anchored = self.anchor_policy is not None and self.anchor_coef > 0
-        if anchored:
-            anchor_std = th.exp(self.anchor_policy.log_std.detach())
-        approx_kl_divs = []
+        logs: dict[str, list[float]] = defaultdict(list)
         continue_training = True
         for epoch in range(self.n_epochs):
             approx_kl_divs = []
             for rollout_data in self.rollout_buffer.get(self.batch_size):
-                actions = rollout_data.actions
-                if isinstance(self.action_space, spaces.Discrete):
-                    actions = rollout_data.actions.long().flatten()
-                evaluated = self.policy.evaluate_actions_dual(
-                    rollout_data.observations, actions, **({"chunk": True} if anchored else {})
-                )
-                values, values_i, log_prob, entropy = evaluated[:4]
-                values, values_i = values.flatten(), values_i.flatten()
-                # the combined advantage, normalized per minibatch after combining
-                advantages = rollout_data.advantages
-                if self.normalize_advantage and len(advantages) > 1:
-                    advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
-                ratio = th.exp(log_prob - rollout_data.old_log_prob)
-                policy_loss_1 = advantages * ratio
-                policy_loss_2 = advantages * th.clamp(ratio, 1 - clip_range, 1 + clip_range)
-                policy_loss = -th.min(policy_loss_1, policy_loss_2).mean()
-                pg_losses.append(policy_loss.item())
-                clip_fractions.append(th.mean((th.abs(ratio - 1) > clip_range).float()).item())
-
-                if clip_range_vf is not None:
-                    values = rollout_data.old_values + th.clamp(
-                        values - rollout_data.old_values, -clip_range_vf, clip_range_vf
-                    )
-                    values_i = rollout_data.old_values_intrinsic + th.clamp(
-                        values_i - rollout_data.old_values_intrinsic, -clip_range_vf, clip_range_vf
-                    )
-                value_loss = F.mse_loss(rollout_data.returns, values)
-                value_loss_i = F.mse_loss(rollout_data.returns_intrinsic, values_i)
-                value_losses.append(value_loss.item())
-                value_losses_i.append(value_loss_i.item())
-                entropy_loss = -th.mean(-log_prob) if entropy is None else -th.mean(entropy)
-                entropy_losses.append(entropy_loss.item())
-                loss = self.vf_coef * value_loss + self.vf_coef_intrinsic * value_loss_i
-                if not warming:
-                    loss = loss + policy_loss + self.ent_coef * entropy_loss
-                if anchored and not warming:
-                    chunk = evaluated[4]
-                    target = rollout_data.anchor.reshape(chunk.shape)
-                    anchor_loss = 0.5 * (((chunk - target) / anchor_std) ** 2).sum(-1).mean()
-                    anchor_losses.append(anchor_loss.item())
-                    loss = loss + self.anchor_coef * anchor_loss
-
+                loss, log_prob = self._loss(rollout_data, clip_range, clip_range_vf, warming, logs)
                 with th.no_grad():
                     log_ratio = log_prob - rollout_data.old_log_prob
                     approx_kl_div = th.mean((th.exp(log_ratio) - 1) - log_ratio).cpu().numpy()
@@ -456,45 +327,92 @@ class DualValuePPO(PPO):
                 if self.target_kl is not None and approx_kl_div > 1.5 * self.target_kl:
                     continue_training = False
                     if self.verbose >= 1:
-                        print(f"Early stopping at step {epoch} due to reaching max kl")
+                        print(f"Early stopping at step {epoch} due to reaching max kl: "
+                              f"{approx_kl_div:.2f}")  # fmt: skip
                     break
-
                 self.policy.optimizer.zero_grad()
                 loss.backward()
-                th.nn.utils.clip_grad_norm_(
-                    [p for p in self.policy.parameters() if p.requires_grad], self.max_grad_norm
-                )
+                # frozen parameters have no gradient (zero_grad sets them to None): clipping all
+                # of them is clipping the moving ones, as SB3 does
+                th.nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
                 self.policy.optimizer.step()
             self._n_updates += 1
             if not continue_training:
                 break
 
-        buffer = self.rollout_buffer
-        record = self.logger.record
-        record("train/entropy_loss", np.mean(entropy_losses))
-        record("train/policy_gradient_loss", np.mean(pg_losses))
-        record("train/value_loss", np.mean(value_losses))  # V_e, under SB3's name
-        record("train/value_loss_intrinsic", np.mean(value_losses_i))
+        buffer, record = self.rollout_buffer, self.logger.record
+        for key, values in logs.items():  # SB3's loss keys (V_e's as value_loss), then ours
+            record(f"train/{key}", np.mean(values))
         record("train/approx_kl", np.mean(approx_kl_divs))
-        record("train/clip_fraction", np.mean(clip_fractions))
         record("train/loss", loss.item())
-        record(
-            "train/explained_variance",
-            explained_variance(buffer.values.flatten(), buffer.returns.flatten()),
-        )
-        record(
-            "train/explained_variance_intrinsic",
-            explained_variance(
-                buffer.values_intrinsic.flatten(), buffer.returns_intrinsic.flatten()
-            ),
-        )
+        for critic in ("", "_intrinsic"):  # V_e's under SB3's name, then V_i's
+            values = getattr(buffer, "values" + critic).flatten()
+            returns = getattr(buffer, "returns" + critic).flatten()
+            record("train/explained_variance" + critic, explained_variance(values, returns))
         record("train/rho", self.rho)
         record("train/critic_warmup", float(warming))
-        if anchor_losses:
-            record("train/anchor_loss", np.mean(anchor_losses))
         if hasattr(self.policy, "log_std"):
             record("train/std", th.exp(self.policy.log_std).mean().item())
         record("train/n_updates", self._n_updates, exclude="tensorboard")
         record("train/clip_range", clip_range)
         if clip_range_vf is not None:
             record("train/clip_range_vf", clip_range_vf)
+
+    def _loss(self, data, clip_range: float, clip_range_vf: float | None, warming: bool, logs):
+        """One minibatch's loss and log-probabilities: SB3's clipped surrogate - entropy + V_e's
+        value loss on the combined advantage, plus V_i's value loss and the clone anchor; during
+        the critic warm-up the value losses only. Appends each term to ``logs``."""
+        actions = data.actions
+        if isinstance(self.action_space, spaces.Discrete):
+            actions = data.actions.long().flatten()
+        anchored = self.anchor_policy is not None and self.anchor_coef > 0 and not warming
+        values, values_i, log_prob, entropy, *chunk = self.policy.evaluate_actions_dual(
+            data.observations, actions, **({"chunk": True} if anchored else {})
+        )
+        # the combined advantage, normalized per minibatch after combining (SB3's lines)
+        advantages = data.advantages
+        if self.normalize_advantage and len(advantages) > 1:
+            advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+        ratio = th.exp(log_prob - data.old_log_prob)
+        policy_loss_1 = advantages * ratio
+        policy_loss_2 = advantages * th.clamp(ratio, 1 - clip_range, 1 + clip_range)
+        policy_loss = -th.min(policy_loss_1, policy_loss_2).mean()
+        value_loss = _value_loss(values, data.old_values, data.returns, clip_range_vf)
+        value_loss_i = _value_loss(
+            values_i, data.old_values_intrinsic, data.returns_intrinsic, clip_range_vf
+        )
+        entropy_loss = -th.mean(-log_prob) if entropy is None else -th.mean(entropy)
+        logs["entropy_loss"].append(entropy_loss.item())
+        logs["policy_gradient_loss"].append(policy_loss.item())
+        logs["value_loss"].append(value_loss.item())  # V_e, under SB3's name
+        logs["value_loss_intrinsic"].append(value_loss_i.item())
+        logs["clip_fraction"].append(th.mean((th.abs(ratio - 1) > clip_range).float()).item())
+
+        # SB3's sum in SB3's order, then ours, each only when it weighs something: so rho = 0,
+        # vf_coef_intrinsic = 0 is SB3's update bit for bit (a zero-weighted V_i loss would
+        # still give V_i's head zero gradients, which shift the clipped norm's last bits)
+        loss = self.vf_coef * value_loss
+        if not warming:  # the critic warm-up drops the policy's terms
+            loss = policy_loss + self.ent_coef * entropy_loss + loss
+        if self.vf_coef_intrinsic > 0:
+            loss = loss + self.vf_coef_intrinsic * value_loss_i
+        if anchored:
+            anchor_loss = self._anchor_loss(chunk[0], data.anchor)
+            logs["anchor_loss"].append(anchor_loss.item())
+            loss = loss + self.anchor_coef * anchor_loss
+        return loss, log_prob
+
+    def _anchor_loss(self, chunk: th.Tensor, anchor: th.Tensor) -> th.Tensor:
+        """The clone anchor (module doc): the chunk's squared distance from the anchor's, in
+        the anchor's stds, summed over action dims and averaged over rows and samples."""
+        anchor_std = th.exp(self.anchor_policy.log_std.detach())
+        return 0.5 * (((chunk - anchor.reshape(chunk.shape)) / anchor_std) ** 2).sum(-1).mean()
+
+
+def _value_loss(values: th.Tensor, old: th.Tensor, returns: th.Tensor, clip: float | None):
+    """SB3's value loss for one critic: MSE to its TD(lambda) return, the change since the
+    rollout clipped to ``clip`` when SB3's ``clip_range_vf`` is set."""
+    values = values.flatten()
+    if clip is not None:
+        values = old + th.clamp(values - old, -clip, clip)
+    return F.mse_loss(returns, values)

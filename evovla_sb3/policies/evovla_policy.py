@@ -10,7 +10,12 @@ DESIGN section 6. The features come from :class:`~evovla_sb3.policies.extractor.
 * two value heads on the critic latent: ``value_net`` is V_e (extrinsic return), so
   ``forward``, ``evaluate_actions`` and ``predict_values`` keep SB3's shapes and semantics and
   the policy trains under plain SB3 PPO; ``value_net_intrinsic`` is V_i. The ``*_dual`` methods
-  return both, for :class:`~evovla_sb3.algos.DualValuePPO`.
+  return both, for :class:`~evovla_sb3.algos.DualValuePPO`;
+* extra outputs for SB3's own rollout loop, which passes on only V_e: after
+  :meth:`~EvoVLAPolicy.keep_extra_outputs`, ``forward`` and ``predict_values`` keep the V_i of
+  their last call in ``last_values_intrinsic``, and ``forward`` its action chunk for the temporal
+  ensemble (:meth:`~EvoVLAPolicy.take_last_chunk`). Off by default: under plain PPO both are
+  SB3's methods.
 
 Example::
 
@@ -37,7 +42,12 @@ from evovla_sb3.policies.extractor import EvoVLAExtractor, check_privileged
 __all__ = ["DUAL_METHODS", "EvoVLAPolicy"]
 
 #: what :class:`~evovla_sb3.algos.DualValuePPO` needs of a policy beyond SB3's ActorCriticPolicy
-DUAL_METHODS = ("forward_dual", "predict_values_dual", "evaluate_actions_dual")
+DUAL_METHODS = (
+    "forward_dual",
+    "predict_values_dual",
+    "evaluate_actions_dual",
+    "keep_extra_outputs",
+)
 
 # constructor arguments of the policy that configure the EvoVLAExtractor
 _EXTRACTOR_ARGS = ("backbone", "features_dim", "allow_privileged", "memory_pooling", "film")
@@ -225,6 +235,42 @@ class EvoVLAPolicy(MultiInputActorCriticPolicy):
         entropy = distribution.entropy()
         out = (values, self.value_net_intrinsic(latent_vf), log_prob, entropy)
         return (*out, self._chunk_from_latent(latent_pi)) if chunk else out
+
+    # ------------------------------------------------------------------ SB3's rollout calls
+    #: whether forward / predict_values keep their extra outputs (:meth:`keep_extra_outputs`)
+    _keep_extras = False
+    #: V_i ``(n, 1)`` of the last ``forward`` or ``predict_values`` call, while extras are kept
+    last_values_intrinsic: th.Tensor | None = None
+    _last_chunk: th.Tensor | None = None
+
+    def keep_extra_outputs(self, keep: bool = True) -> None:
+        """From now on (``keep``), ``forward`` and ``predict_values`` return what SB3's do and
+        keep V_i of the same pass in ``last_values_intrinsic``, ``forward`` also its action
+        chunk for :meth:`take_last_chunk`: SB3's ``collect_rollouts`` calls exactly these two
+        and passes on only V_e (DualValuePPO's buffer and the temporal ensemble read the rest)."""
+        self._keep_extras = bool(keep)
+        self.last_values_intrinsic = self._last_chunk = None
+
+    def forward(self, obs: PyTorchObs, deterministic: bool = False):
+        if not self._keep_extras:
+            return super().forward(obs, deterministic)
+        actions, values, values_i, log_prob, chunk = self.forward_dual(obs, deterministic, True)
+        self.last_values_intrinsic, self._last_chunk = values_i.detach(), chunk.detach()
+        return actions, values, log_prob
+
+    def predict_values(self, obs: PyTorchObs) -> th.Tensor:
+        if not self._keep_extras:
+            return super().predict_values(obs)
+        values, values_i = self.predict_values_dual(obs)
+        self.last_values_intrinsic = values_i.detach()
+        return values
+
+    def take_last_chunk(self) -> th.Tensor | None:
+        """The action chunk means of the last ``forward`` pass, once (None afterwards, and
+        None unless extras are kept): the ensemble executes it at the observation that pass
+        chose its action for, so a chunk is never used for a later step."""
+        chunk, self._last_chunk = self._last_chunk, None
+        return chunk
 
     def _chunk_from_latent(self, latent_pi: th.Tensor) -> th.Tensor:
         heads = [self.action_net, *self.chunk_heads]

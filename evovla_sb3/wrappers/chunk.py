@@ -14,9 +14,9 @@ therefore the ratio of the first-action Gaussian that SB3 computes (docs/trainin
 "Executors"). With the Gaussian's mean as ``x_t`` this is :class:`TemporalEnsemble` exactly.
 
 The rows ``mu_t[1..]`` are the policy's means at the observation the action was chosen for: the
-chunk the algorithm's own forward pass computed when it hands it over (:meth:`provide_chunk`,
-as :class:`~evovla_sb3.algos.DualValuePPO` does), else one extra ``predict_action_chunk`` pass
-here (SB3's PPO).
+chunk of the algorithm's own forward pass when there is one (given with :meth:`provide_chunk`,
+or kept by the policy's ``forward``, which :class:`~evovla_sb3.algos.DualValuePPO` has it do:
+``take_last_chunk``), else one extra ``predict_action_chunk`` pass here (SB3's PPO).
 
 Example::
 
@@ -62,6 +62,7 @@ class VecTemporalEnsemble(VecEnvWrapper):
     def reset(self):
         self._obs = self.venv.reset()
         self._provided = None
+        self._forward_chunk()  # a chunk for the observation before the reset is stale
         self._ensemble.episode_done(np.ones(self.num_envs, bool))
         return self._obs
 
@@ -77,17 +78,28 @@ class VecTemporalEnsemble(VecEnvWrapper):
     def step_async(self, actions: np.ndarray) -> None:
         if self._obs is None:
             raise RuntimeError("VecTemporalEnsemble.step_async before reset(): reset the VecEnv")
-        if self._provided is not None:
-            chunk, self._provided = self._provided.copy(), None
-        else:
+        chunk, self._provided = self._provided, None
+        if chunk is None:
+            chunk = self._forward_chunk()
+        if chunk is None:
             training = self.policy.training
             self.policy.set_training_mode(False)
             with th.no_grad():
                 chunk = self.policy.predict_action_chunk(self._obs).cpu().numpy()
             self.policy.set_training_mode(training)
+        chunk = chunk.copy()  # row 0 is overwritten; the caller's array stays as it was
         chunk[:, 0] = np.asarray(actions, np.float32).reshape(chunk[:, 0].shape)
         executed = np.clip(self._ensemble.push(chunk), self._low, self._high)
         self.venv.step_async(executed)
+
+    def _forward_chunk(self) -> np.ndarray | None:
+        # the chunk the policy's last forward pass kept (SB3's rollout loop calls forward, then
+        # steps this env); taking it clears it, so it serves that one step only
+        take = getattr(self.policy, "take_last_chunk", None)
+        chunk = take() if callable(take) else None
+        if chunk is None or tuple(chunk.shape) != self._chunk_shape:
+            return None
+        return np.asarray(chunk.cpu().numpy(), np.float32)
 
     def step_wait(self):
         obs, rewards, dones, infos = self.venv.step_wait()
