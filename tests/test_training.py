@@ -273,7 +273,7 @@ def test_trainconfig_defaults_are_the_documented_main_job():
 
 def test_demo_cache_key_carries_the_simulator_fingerprint():
     from evovla_sb3.data.demos import envs_fingerprint
-    from evovla_sb3.training.pipeline import _demo_key
+    from evovla_sb3.training.preparation import _demo_key
 
     key = _demo_key(TrainConfig())
     assert key.endswith(f"-env{envs_fingerprint()}")  # changed envs never reuse stale demos

@@ -5,10 +5,11 @@ Phases, each timed into the report:
 1. **validate** everything before any work (:func:`validate_run`): the config, the backbone,
    a ``demos_dir``, the output folder, and on ``--resume`` the latest bundle's task and policy
    shape. A problem raises a typed error (the CLI exits 2 with its message).
-2. **prepare** what is missing into the cache (:func:`prepare`), each reused by the next run:
-   demonstrations (``config.demos`` at the config's image size), the stage dictionary (offline
-   discovery from them), the compact evaluator (``config.calibrate_epochs``), and the IoU map
-   from discovered to ground-truth stages (evaluation only: it serves the HR metric).
+2. **prepare** what is missing into the cache, each reused by the next run
+   (:mod:`evovla_sb3.training.preparation`): demonstrations (``config.demos`` at the config's
+   image size), the stage dictionary (offline discovery from them), the compact evaluator
+   (``config.calibrate_epochs``), and the IoU map from discovered to ground-truth stages
+   (evaluation only: it serves the HR metric).
 3. **BC** (not for ``ppo``): replay the demos through the shaping, L1 on normalized action
    chunks, log-std to ``bc_log_std``, critic warm-up (:mod:`evovla_sb3.training.bc`); then a
    BC-only evaluation and a first bundle at step 0.
@@ -28,11 +29,7 @@ count, shaping states, RNG states and the history continue; episodes in progress
 from __future__ import annotations
 
 import contextlib
-import hashlib
-import json
 import time
-import warnings
-from dataclasses import dataclass
 from pathlib import Path
 
 from rich.console import Console
@@ -63,6 +60,7 @@ from evovla_sb3.training.model import (
     hold_memory,
     start_fine_tuning,
 )
+from evovla_sb3.training.preparation import Prepared, cache_root, prepare
 from evovla_sb3.training.report import (
     build_report,
     new_history,
@@ -73,6 +71,7 @@ from evovla_sb3.training.report import (
 from evovla_sb3.training.warm_start import progress_bar as _progress
 from evovla_sb3.training.warm_start import warm_start
 
+# cache_root and prepare are preparation's, importable from here as before the split
 __all__ = ["DEVICES", "TrainInputError", "cache_root", "prepare", "run_training", "validate_run"]
 
 DEVICES = ("cpu", "cuda", "auto")
@@ -81,26 +80,6 @@ KEEP_BUNDLES = 3  # newest periodic bundles kept (older deleted; step 0, the clo
 
 class TrainInputError(EvoVLAError, ValueError):
     """Inputs of ``evovla train`` that do not fit together (checked before any work)."""
-
-
-def cache_root(cache: str | Path | None = None) -> Path:
-    """``cache``, else ``$EVOVLA_CACHE``, else ``~/.cache/evovla``."""
-    import os
-
-    if cache is not None:
-        return Path(cache)
-    return Path(os.environ.get("EVOVLA_CACHE") or Path.home() / ".cache" / "evovla")
-
-
-@dataclass
-class Prepared:
-    """What the prepare phase gives the rest: demos folder, dictionary, evaluator, HR map."""
-
-    demos_dir: Path
-    dictionary: object
-    evaluator: object
-    stage_map: dict[int, int] | None
-    stage_map_source: str
 
 
 # ------------------------------------------------------------------------------ validation
@@ -151,120 +130,6 @@ def validate_run(config: TrainConfig, out: Path, resume: bool, source=None) -> B
             "continue it or choose another --out"
         )
     return None
-
-
-# ------------------------------------------------------------------------------ prepare
-def _demo_key(config: TrainConfig, scene_edits: tuple = ()) -> str:
-    if config.demos_dir is not None:
-        digest = hashlib.sha1(str(Path(config.demos_dir).resolve()).encode()).hexdigest()[:10]
-        return f"custom-{digest}"
-    from evovla_sb3.data.demos import envs_fingerprint
-
-    # the simulator's fingerprint is part of the key: changed tasks or experts never reuse
-    # stale demos, dictionaries or evaluators
-    key = f"demos-n{config.demos}-s{config.seed}-px{config.image_size}-env{envs_fingerprint()}"
-    if scene_edits:
-        scene = "; ".join(repr(edit) for edit in scene_edits)
-        key += f"-scene{hashlib.sha1(scene.encode()).hexdigest()[:8]}"
-    return key
-
-
-def prepare(
-    config: TrainConfig, cache: Path, console: Console, phases: dict, scene_edits: tuple = ()
-) -> Prepared:
-    """Demos, dictionary, evaluator and HR stage map for ``config``, from the cache or made
-    (demos and near misses rendered with ``scene_edits``)."""
-    from evovla_sb3.fileio import file_lock
-
-    folder = cache / config.task
-    key = _demo_key(config, scene_edits)
-    # concurrent runs sharing one cache prepare one key at a time: the
-    # second waits, then reuses the demos, dictionary, stage map and evaluator the first made
-    with file_lock(folder / f"{key}.lock"):
-        return _prepare(config, folder, key, console, phases, scene_edits)
-
-
-def _prepare(
-    config: TrainConfig, folder: Path, key: str, console: Console, phases: dict, scene_edits
-) -> Prepared:
-    """:func:`prepare` once it holds the key's lock."""
-    from evovla_sb3.data.collect import collect_demos
-    from evovla_sb3.data.demos import load_demos, read_manifest
-    from evovla_sb3.fileio import atomic_write_text
-    from evovla_sb3.rewards.calibration import CalibrationConfig, calibrate
-    from evovla_sb3.rewards.compact import CompactEvaluator, dictionary_fingerprint
-    from evovla_sb3.stages.dictionary import load_dictionary
-    from evovla_sb3.stages.offline import discovery_fingerprint
-    from evovla_sb3.stages.pipeline import discover_folder, recall_folder
-
-    t0 = time.perf_counter()
-    if config.demos_dir is not None:
-        demos_dir = Path(config.demos_dir)
-    else:
-        demos_dir = folder / key
-        collect_demos(
-            config.task,
-            config.demos,
-            demos_dir,
-            seed=config.seed,
-            image_size=config.image_size,
-            console=console,
-            scene_edits=scene_edits,
-        )
-    manifest = read_manifest(demos_dir)
-    phases["prepare_demos"] += time.perf_counter() - t0
-
-    t0 = time.perf_counter()
-    # the discovery's own version too: changed event detection or wording rediscovers
-    dict_key = f"{key}.discovery{discovery_fingerprint()}"
-    dict_file = folder / f"{dict_key}.dictionary.json"
-    if dict_file.is_file():
-        dictionary = load_dictionary(dict_file)
-    else:
-        dictionary = discover_folder(config.task, demos_dir)
-        dictionary.save(dict_file)
-    map_file = folder / f"{dict_key}.stage_map.json"
-    if map_file.is_file():
-        saved = json.loads(map_file.read_text())
-        stage_map, source = saved["stage_map"], saved["source"]
-    else:
-        try:  # evaluation only: the IoU map serves the HR metric, never training
-            result = recall_folder(config.task, dictionary, demos_dir)
-            stage_map, source = {str(k): v for k, v in result.stage_map.items()}, "iou"
-        except EvoVLAError:
-            stage_map, source = None, "identity (no ground truth in the demos folder)"
-        atomic_write_text(map_file, json.dumps({"stage_map": stage_map, "source": source}) + "\n")
-    phases["prepare_dictionary"] += time.perf_counter() - t0
-
-    t0 = time.perf_counter()
-    hard = "no_hard_negatives" not in config.ablations
-    ev_file = folder / (
-        f"{key}.evaluator-e{config.calibrate_epochs}-nm{config.near_miss_episodes}"
-        f"{'' if hard else '-nohn'}.pt"
-    )
-    evaluator = None
-    if ev_file.is_file():
-        evaluator = CompactEvaluator.load(ev_file)
-        if evaluator.fingerprint != dictionary_fingerprint(dictionary):
-            evaluator = None  # calibrated for another dictionary: recalibrate
-    if evaluator is None:
-        cal = CalibrationConfig(
-            epochs=config.calibrate_epochs,
-            seed=config.seed,
-            hard_negatives=hard,
-            near_miss_episodes=config.near_miss_episodes,
-        )
-        with warnings.catch_warnings():
-            warnings.filterwarnings("ignore", category=UserWarning, module=r"minari(\.|$)")
-            demos = load_demos(demos_dir)
-        with _progress(console) as progress:
-            evaluator, _ = calibrate(
-                config.task, demos, dictionary, cal, manifest.image_size, progress, scene_edits
-            )
-        evaluator.save(ev_file)
-    phases["prepare_evaluator"] += time.perf_counter() - t0
-    stage_map = None if stage_map is None else {int(k): int(v) for k, v in stage_map.items()}
-    return Prepared(demos_dir, dictionary, evaluator, stage_map, source)
 
 
 # ------------------------------------------------------------------------------ the run
