@@ -37,7 +37,11 @@ from torch.nn import functional as F
 
 from evovla_sb3.data.augment import random_shift
 from evovla_sb3.errors import EvoVLAError
-from evovla_sb3.wrappers.providers import ObservationImageProvider, ObservationPoseProvider
+from evovla_sb3.wrappers.providers import (
+    ObservationImageProvider,
+    ObservationPoseProvider,
+    pose_reader,
+)
 
 __all__ = [
     "BCError",
@@ -160,14 +164,6 @@ def dagger_data(rollouts, normalizer, chunk_size: int, gamma: float, index_offse
     )
 
 
-def _pose_reader(provider: ObservationPoseProvider, raw_obs: dict):
-    def read(i: int, target):
-        ee, obj = provider(raw_obs, {}, target)
-        return ee, obj, provider.yaw_symmetry(target)
-
-    return read
-
-
 def replay_demos(
     demos: Sequence,
     normalizer,
@@ -255,7 +251,11 @@ def _replay_shaping(shaping, demo, a_norm, frames, poses, r_i, progress) -> dict
             f"demo {demo.index} has no 'state' observation (or no object names were given): "
             "POE needs the object poses during the replay"
         )
-    shaping.observe_reset(np.ones(1, bool), _pose_reader(poses, raw(0)) if with_poe else None)
+
+    def read(t: int):  # the poses of frame t (None: no POE)
+        return pose_reader([poses], [raw(t)], [{}]) if with_poe else None
+
+    shaping.observe_reset(np.ones(1, bool), read(0))
     n_stages = len(shaping.stage.targets)
     stage = np.zeros(steps, np.int64)
     memory = mask = None
@@ -268,8 +268,7 @@ def _replay_shaping(shaping, demo, a_norm, frames, poses, r_i, progress) -> dict
     stage[0] = int(shaping.stage.kappa[0])
     for t in range(steps):
         images = frames(raw(t + 1), {})[None]
-        read = _pose_reader(poses, raw(t + 1)) if with_poe else None
-        out = shaping.step(images, a_norm[t][None], [float(demo.rewards[t])], read)
+        out = shaping.step(images, a_norm[t][None], [float(demo.rewards[t])], read(t + 1))
         r_i[t] = float(out["reward_intrinsic"][0])
         if t + 1 < steps:
             stage[t + 1] = min(int(out["stage"][0]), n_stages - 1)

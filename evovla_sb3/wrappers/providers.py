@@ -48,7 +48,9 @@ __all__ = [
     "PoseProvider",
     "PosesInInfo",
     "RenderImageProvider",
+    "default_image_provider",
     "default_pose_provider",
+    "pose_reader",
 ]
 
 Pose = tuple[np.ndarray, np.ndarray]  # position (3,) in m, quaternion wxyz (4,)
@@ -152,6 +154,11 @@ class RenderImageProvider(ImageProvider):
         if frame is None:
             raise MissingImageError("env.render() returned None; is render_mode='rgb_array'?")
         return np.asarray(frame, dtype=np.uint8)[None]
+
+
+def default_image_provider(scorer) -> ObservationImageProvider:
+    """Our tasks' camera keys, as many as ``scorer`` reads: ``image`` (and ``wrist_image``)."""
+    return ObservationImageProvider(("image", "wrist_image")[: max(1, scorer.num_views)])
 
 
 # -- poses ------------------------------------------------------------------------------------
@@ -386,3 +393,29 @@ def default_pose_provider(env: gym.Env) -> PoseProvider:
         "and object poses; pass pose_provider=ObservationPoseProvider(...) naming the "
         "observation slices, or a PoseProvider subclass (see evovla_sb3.wrappers.providers)"
     )
+
+
+def pose_reader(
+    providers: Sequence[PoseProvider],
+    observations: Sequence,
+    infos: Sequence[dict],
+    terminal: Sequence[bool] | None = None,
+):
+    """The pose reader the shaping steps with (:class:`~evovla_sb3.rewards.shaping.ShapingStep`).
+
+    ``read(i, target) -> (ee_pose, object_pose, yaw_symmetry)`` from env ``i``'s provider,
+    observation and info, or None where the provider cannot see the poses this step, or where
+    env ``i`` is ``terminal`` and its provider reads the simulator (an auto-reset VecEnv has
+    already reset it: the terminal state is gone).
+    """
+
+    def read(i: int, target: str | None):
+        provider = providers[i]
+        if terminal is not None and terminal[i] and not provider.reads_observation:
+            return None
+        pose = provider(observations[i], infos[i], target)
+        if pose is None:  # e.g. the target's tag is occluded: no transition this step
+            return None
+        return (*pose, provider.yaw_symmetry(target))
+
+    return read

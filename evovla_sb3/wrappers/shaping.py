@@ -9,11 +9,26 @@ Stack them innermost first (:func:`evovla_sb3.wrappers.stack.shape_env` does it)
     env = IntrinsicReward(env, rho=0.6)                 # reward = r_e + rho * intrinsic
 
 Inner wrappers leave the reward untouched and report their term in ``info["reward_<term>"]``;
-:class:`IntrinsicReward` reads the terms present (a missing one counts 0) and returns the
-combined reward. Each wrapper holds the batched term of :mod:`evovla_sb3.rewards.terms` with one
-env, so the math is the same code the VecEnv wrapper runs. For many envs prefer
-:class:`~evovla_sb3.wrappers.vec.VecEvoVLAReward`: one scorer call per step and one world-model
-update per ``update_every`` steps for the whole batch instead of one per env.
+:class:`IntrinsicReward` writes every term (an absent one counts 0) and returns the combined
+reward. For many envs prefer :class:`~evovla_sb3.wrappers.vec.VecEvoVLAReward`: one scorer call
+per step and one world-model update per ``update_every`` steps for the whole batch.
+
+One step order. The wrappers of a stack share one
+:class:`~evovla_sb3.rewards.shaping.ShapingStep` with ``n_envs=1`` (an :class:`EnvShaping`):
+the innermost shaping wrapper creates it, each wrapper adds its term to it (SAR its frame
+source too, POE its pose source), and the innermost runs the whole step once, right after the
+env's step; each wrapper then copies its own keys from that step's output into ``info`` and the
+observation. So which term runs first, what each passes to the next, the budget and
+:func:`~evovla_sb3.rewards.shaping.combine` are written once, in ``ShapingStep``, the code
+VecEvoVLAReward runs for ``n`` envs, and the two entry points give the same rewards.
+
+Why adapters over one shared step rather than one wrapper over the whole shaping: the per-term
+wrappers are the public, composable API (a wrapper alone, an ablation that leaves one out,
+``env.spec`` rebuilding the stack from each wrapper's ``RecordConstructorArgs``), and a wrapper
+that ran its own term would need the previous term's outputs passed up through ``info`` and
+would restate the order. What follows from it: the terms run in the documented order however
+the wrappers are stacked; ``r_e`` is the reward of the env under the innermost shaping wrapper,
+and the frames and poses are read from that env's observation and ``info``.
 """
 
 from __future__ import annotations
@@ -26,8 +41,8 @@ from evovla_sb3.rewards.budget import ExplorationBudget
 from evovla_sb3.rewards.memory import MemoryConfig
 from evovla_sb3.rewards.poe import POEConfig
 from evovla_sb3.rewards.sar import SARConfig
-from evovla_sb3.rewards.shaping import TERM_KEYS, check_rho, combine
-from evovla_sb3.rewards.terms import CuriosityTerm, ProgressTerm, StageTerm, relative_pose_batch
+from evovla_sb3.rewards.shaping import ShapingStackError, ShapingStep, check_rho, step_info
+from evovla_sb3.rewards.terms import CuriosityTerm, ProgressTerm, StageTerm
 from evovla_sb3.rewards.threads import REWARD_THREADS
 from evovla_sb3.wrappers.observation import (
     add_keys,
@@ -37,9 +52,10 @@ from evovla_sb3.wrappers.observation import (
 )
 from evovla_sb3.wrappers.providers import (
     ImageProvider,
-    ObservationImageProvider,
     PoseProvider,
+    default_image_provider,
     default_pose_provider,
+    pose_reader,
 )
 
 __all__ = [
@@ -50,16 +66,94 @@ __all__ = [
     "StageAlignedReward",
 ]
 
-EMBEDDING_KEY = "image_embedding"  # info key passing the scorer's embedding to the memory
+
+class EnvShaping:
+    """One env's shaping, shared by the shaping wrappers of its stack (module doc).
+
+    Attributes:
+        core: the :class:`~evovla_sb3.rewards.shaping.ShapingStep` (``n_envs=1``) holding the
+            stack's terms.
+        images: SAR's frame source (None without a :class:`StageAlignedReward`).
+        poses: POE's pose source (None without a :class:`PoseCuriosity`).
+        out: the last step's output (:meth:`ShapingStep.step`), None after a reset.
+    """
+
+    def __init__(self) -> None:
+        self.core = ShapingStep(1)
+        self.images: ImageProvider | None = None
+        self.poses: PoseProvider | None = None
+        self.out: dict | None = None
+        self._wrappers: set[str] = set()
+
+    def claim(self, wrapper: str) -> None:
+        """Record that ``wrapper`` (a class name) is in the stack; a second one is refused."""
+        if wrapper in self._wrappers:
+            raise ShapingStackError(
+                f"the env is already wrapped in {wrapper}: apply each shaping wrapper once"
+            )
+        self._wrappers.add(wrapper)
+
+    def _read(self, obs, info):
+        return None if self.poses is None else pose_reader([self.poses], [obs], [info])
+
+    def reset(self, obs, info: dict) -> None:
+        self.core.observe_reset(np.ones(1, bool), self._read(obs, info))
+        self.out = None
+
+    def step(self, obs, info: dict, action, reward) -> None:
+        images = None if self.images is None else self.images(obs, info)[None]
+        action = np.asarray(action, np.float32).reshape(1, -1)
+        self.out = self.core.step(images, action, [float(reward)], self._read(obs, info))
 
 
-class StageAlignedReward(gym.Wrapper, gym.utils.RecordConstructorArgs):
+class _ShapingWrapper(gym.Wrapper):
+    """What the shaping wrappers share: the stack's :class:`EnvShaping`, found on the wrappers
+    below (or created, by the innermost one, which then resets and steps it)."""
+
+    def __init__(self, env: gym.Env) -> None:
+        gym.Wrapper.__init__(self, env)
+        try:
+            found = env.get_wrapper_attr("shaping")
+        except AttributeError:
+            found = None
+        self.runs_shaping = not isinstance(found, EnvShaping)
+        self.shaping: EnvShaping = EnvShaping() if self.runs_shaping else found
+
+    def _join(self, **terms) -> None:
+        """Add this wrapper and its ``terms`` to the stack's shaping: the last step of a
+        constructor, so that one which fails leaves the stack below as it was."""
+        self.shaping.claim(type(self).__name__)
+        self.shaping.core.add(**terms)
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        if self.runs_shaping:
+            self.shaping.reset(obs, info)
+        return self._reset(obs, info), info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        if self.runs_shaping:
+            self.shaping.step(obs, info, action, reward)
+        obs, reward = self._step(obs, reward, info, self.shaping.out)
+        return obs, reward, terminated, truncated, info
+
+    def _reset(self, obs, info: dict):
+        """The observation after a reset (``info`` may gain keys)."""
+        return obs
+
+    def _step(self, obs, reward, info: dict, out: dict):
+        """``(obs, reward)`` of a step, this wrapper's keys written from ``out`` (one env's)."""
+        return obs, reward
+
+
+class StageAlignedReward(_ShapingWrapper, gym.utils.RecordConstructorArgs):
     """Stage-Aligned Reward: scores each frame against the stage dictionary and gates stages.
 
     Adds ``info["reward_stage"]``, ``info["stage"]`` (active stage after the step),
     ``info["stage_scored"]``, ``info["stage_score"]`` (its score ``u``), ``info["stage_advanced"]``,
-    ``info["stage_window_sum"]`` (the gate's window sum) and ``info["image_embedding"]``;
-    observation keys ``stage`` and ``instruction``.
+    ``info["stage_window_sum"]`` (the gate's window sum) and ``info["image_embedding"]`` (the
+    scorer's embedding of the frame); observation keys ``stage`` and ``instruction``.
 
     Args:
         env: any env whose frames the image provider can read.
@@ -100,15 +194,11 @@ class StageAlignedReward(gym.Wrapper, gym.utils.RecordConstructorArgs):
             config=config,
             threads=threads,
         )
-        gym.Wrapper.__init__(self, env)
-        self.images = image_provider or ObservationImageProvider(
-            ("image", "wrist_image")[: max(1, scorer.num_views)]
-        )
+        _ShapingWrapper.__init__(self, env)
+        self.images = image_provider or default_image_provider(scorer)
         self.images.bind(env)
         self.images.check(env.observation_space)
         self.term = StageTerm(scorer, dictionary, 1, config, threads=threads)
-        self.stage_targets = self.term.targets
-        self.stage_scorer = scorer
         text = getattr(env.unwrapped, "instruction", None) or dictionary.task_description
         self._instruction = scorer.encode_texts([text])[0]
         self.observation_space = extend_space(
@@ -118,40 +208,26 @@ class StageAlignedReward(gym.Wrapper, gym.utils.RecordConstructorArgs):
                 "instruction": instruction_space(scorer.embed_dim),
             },
         )
+        self._join(stage=self.term)
+        self.shaping.images = self.images
 
     def _obs(self, obs):
         return add_keys(obs, {"stage": int(self.term.kappa[0]), "instruction": self._instruction})
 
-    def reset(self, **kwargs):
-        obs, info = self.env.reset(**kwargs)
-        self.term.reset()
-        info["stage"] = 0
-        return self._obs(obs), info
+    def _reset(self, obs, info):
+        info["stage"] = int(self.term.kappa[0])
+        return self._obs(obs)
 
-    def step(self, action):
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        out = self.term.step(self.images(obs, info)[None])
-        info["reward_stage"] = float(out["r_stage"][0])
-        info["stage"] = int(out["kappa"][0])
-        info["stage_scored"] = int(out["kappa_scored"][0])
-        info["stage_score"] = float(out["u_kappa"][0])
-        info["stage_advanced"] = bool(out["advanced"][0])
-        info["stage_window_sum"] = float(out["window_sum"][0])
-        info[EMBEDDING_KEY] = out["embedding"][0]
-        return self._obs(obs), reward, terminated, truncated, info
+    def _step(self, obs, reward, info, out):
+        info.update(step_info(out, 0, "stage"))
+        info["image_embedding"] = out["embedding"][0]
+        return self._obs(obs), reward
 
 
-def _stage_targets(env: gym.Env) -> list | None:
-    try:
-        return env.get_wrapper_attr("stage_targets")
-    except AttributeError:
-        return None
-
-
-class PoseCuriosity(gym.Wrapper, gym.utils.RecordConstructorArgs):
+class PoseCuriosity(_ShapingWrapper, gym.utils.RecordConstructorArgs):
     """Pose-Based Object Exploration: curiosity of online world models over gripper-object pose.
 
-    Reads the active stage's target object from an inner :class:`StageAlignedReward` (its
+    The target object is the active stage's, from the stack's :class:`StageAlignedReward` (its
     dictionary's ``targets``; the provider's default object without one). Adds
     ``info["reward_curiosity"]``, ``info["reward_progress_base"]`` and ``info["poe_loss"]``.
 
@@ -185,56 +261,26 @@ class PoseCuriosity(gym.Wrapper, gym.utils.RecordConstructorArgs):
             self, pose_provider=pose_provider, config=config, seed=seed, device=device,
             threads=threads,
         )  # fmt: skip
-        gym.Wrapper.__init__(self, env)
+        _ShapingWrapper.__init__(self, env)
         self.poses = pose_provider or default_pose_provider(env)
         self.poses.bind(env)
         action_dim = int(np.prod(env.action_space.shape))
         config = (config or POEConfig()).replace(action_dim=action_dim)
         self.term = CuriosityTerm(1, config, seed=seed, device=device, threads=threads)
-        self._targets = _stage_targets(env)
+        self._join(curiosity=self.term)
+        self.shaping.poses = self.poses
 
-    def _target(self, info: dict, key: str) -> str | None:
-        if self._targets is None or key not in info:
-            return None
-        return self._targets[int(info[key])]
-
-    def _z(self, obs, info, target) -> tuple[np.ndarray, np.ndarray]:
-        """``z`` ``(1, 6)`` and whether the provider saw the poses ``(1,)``."""
-        poses = self.poses(obs, info, target)
-        if poses is None:  # e.g. the target's tag is occluded: no transition this step
-            return np.zeros((1, 6)), np.zeros(1, bool)
-        (p, q), (op, oq) = poses
-        sym = self.poses.yaw_symmetry(target)
-        return relative_pose_batch([p], [q], [op], [oq], [sym]), np.ones(1, bool)
-
-    def reset(self, **kwargs):
-        obs, info = self.env.reset(**kwargs)
-        self.term.reset()
-        self.term.observe(*self._z(obs, info, self._target(info, "stage")))
-        return obs, info
-
-    def step(self, action):
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        z_next, seen = self._z(obs, info, self._target(info, "stage_scored"))
-        out = self.term.step(np.asarray(action, np.float32)[None], z_next, seen)
-        info["reward_curiosity"] = float(out["r_cur"][0])
-        info["reward_progress_base"] = float(out["r_base"][0])
+    def _step(self, obs, reward, info, out):
+        info.update(step_info(out, 0, "curiosity"))
         info["poe_loss"] = float(out["loss_forward"])
-        self.term.begin_next(
-            z_next,
-            seen,
-            [bool(info.get("stage_advanced"))],
-            lambda rows: self._z(obs, info, self._target(info, "stage")),
-        )
-        self.term.launch()  # the world models' gradient step overlaps what runs next
-        return obs, reward, terminated, truncated, info
+        return obs, reward
 
 
-class MemoryGatedProgress(gym.Wrapper, gym.utils.RecordConstructorArgs):
+class MemoryGatedProgress(_ShapingWrapper, gym.utils.RecordConstructorArgs):
     """Long-Horizon Memory: gates the progress reward by a learned progress estimate.
 
-    Needs an inner :class:`StageAlignedReward` (its image embedding is the memory's latent) and
-    reads ``r_base`` from an inner :class:`PoseCuriosity` (0 without one). Adds
+    Needs a :class:`StageAlignedReward` below it (its image embedding is the memory's latent)
+    and takes ``r_base`` from the stack's :class:`PoseCuriosity` (0 without one). Adds
     ``info["reward_progress"]``, ``info["progress_gate"]`` and observation keys ``memory``
     ``(K, d)`` and ``memory_mask`` ``(K,)`` (all zeros / False at an episode's first step).
 
@@ -247,9 +293,15 @@ class MemoryGatedProgress(gym.Wrapper, gym.utils.RecordConstructorArgs):
         threads: its torch intra-op threads, int >= 1 or None (torch's setting).
 
     Example:
-        >>> env = MemoryGatedProgress(StageAlignedReward(base_env, scorer, dictionary))
+        >>> from evovla_sb3.envs import make_env
+        >>> from evovla_sb3.rewards.compact import load_default_evaluator
+        >>> from evovla_sb3.stages.pipeline import load_shipped_dictionary
+        >>> sar = StageAlignedReward(make_env("stack", obs_mode="both", image_size=64),
+        ...                          load_default_evaluator("stack"),
+        ...                          load_shipped_dictionary("stack"))
+        >>> env = MemoryGatedProgress(sar)
         >>> obs, info = env.reset(seed=0)
-        >>> obs["memory_mask"].any()
+        >>> bool(obs["memory_mask"].any())  # the store is empty at an episode's start
         False
     """
 
@@ -264,83 +316,75 @@ class MemoryGatedProgress(gym.Wrapper, gym.utils.RecordConstructorArgs):
         gym.utils.RecordConstructorArgs.__init__(
             self, config=config, seed=seed, device=device, threads=threads
         )
-        gym.Wrapper.__init__(self, env)
-        try:
-            scorer = env.get_wrapper_attr("stage_scorer")
-        except AttributeError as exc:
-            raise TypeError(
+        _ShapingWrapper.__init__(self, env)
+        stage = self.shaping.core.stage
+        if stage is None:
+            raise ShapingStackError(
                 "MemoryGatedProgress needs a StageAlignedReward below it (its image embedding "
                 "is the memory's input): wrap the env with StageAlignedReward first"
-            ) from exc
-        config = (config or MemoryConfig()).replace(input_dim=int(scorer.embed_dim))
+            )
+        config = (config or MemoryConfig()).replace(input_dim=int(stage.scorer.embed_dim))
         self.term = ProgressTerm(1, config, seed=seed, device=device, threads=threads)
         self.observation_space = extend_space(
             env.observation_space, memory_spaces(config.top_k, config.dim)
         )
+        self._join(progress=self.term)
 
     def _obs(self, obs, context, mask):
         return add_keys(obs, {"memory": context[0], "memory_mask": mask[0].astype(np.int8)})
 
-    def reset(self, **kwargs):
-        obs, info = self.env.reset(**kwargs)
-        self.term.reset()
-        return self._obs(obs, *self.term.empty_context()), info
+    def _reset(self, obs, info):
+        return self._obs(obs, *self.term.empty_context())
 
-    def step(self, action):
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        if EMBEDDING_KEY not in info:
-            raise TypeError(
-                "MemoryGatedProgress found no info['image_embedding']: put a StageAlignedReward "
-                "below it"
-            )
-        r_base = np.array([info.get("reward_progress_base", 0.0)])
-        out = self.term.step(info[EMBEDDING_KEY][None], r_base, [info["stage_window_sum"]])
-        info["reward_progress"] = float(out["r_prog"][0])
-        info["progress_gate"] = float(out["progress_gate"][0])
-        return self._obs(obs, out["context"], out["mask"]), reward, terminated, truncated, info
+    def _step(self, obs, reward, info, out):
+        info.update(step_info(out, 0, "progress"))
+        return self._obs(obs, out["memory"], out["memory_mask"]), reward
 
 
-class CappedExploration(gym.Wrapper, gym.utils.RecordConstructorArgs):
+class CappedExploration(_ShapingWrapper, gym.utils.RecordConstructorArgs):
     """Exploration budget: ``r_cur + r_prog`` pay at most ``budget`` per stage of an episode.
 
-    Reads ``info["reward_curiosity"]``, ``info["reward_progress"]`` (a missing one counts 0) and
-    ``info["stage_advanced"]`` from the wrappers below; adds ``info["reward_budget"]`` (<= 0, the
-    excess taken back; :mod:`evovla_sb3.rewards.budget`).
+    Charges the stack's ``r_cur + r_prog`` (an absent term counts 0) to the active stage, which
+    the stack's :class:`StageAlignedReward` advances (without one, the episode is one stage);
+    adds ``info["reward_budget"]`` (<= 0, the excess taken back;
+    :mod:`evovla_sb3.rewards.budget`).
 
     Args:
         env: a shaped env (a :class:`StageAlignedReward` below it).
         budget: most exploration reward paid per stage, finite >= 0.
 
     Example:
-        >>> env = IntrinsicReward(CappedExploration(PoseCuriosity(StageAlignedReward(
-        ...     base_env, scorer, d)), budget=0.5))
-        >>> _, reward, *_, info = env.step(action)
-        >>> info["reward_budget"] <= 0
+        >>> from evovla_sb3.envs import make_env
+        >>> from evovla_sb3.rewards.compact import load_default_evaluator
+        >>> from evovla_sb3.stages.pipeline import load_shipped_dictionary
+        >>> sar = StageAlignedReward(make_env("stack", obs_mode="both", image_size=64),
+        ...                          load_default_evaluator("stack"),
+        ...                          load_shipped_dictionary("stack"))
+        >>> env = CappedExploration(PoseCuriosity(sar), budget=0.0)  # exploration pays nothing
+        >>> obs, info = env.reset(seed=0)
+        >>> _, _, _, _, info = env.step(env.action_space.sample())
+        >>> info["reward_budget"] == -info["reward_curiosity"]
         True
     """
 
     def __init__(self, env: gym.Env, budget: float) -> None:
         gym.utils.RecordConstructorArgs.__init__(self, budget=budget)
-        gym.Wrapper.__init__(self, env)
+        _ShapingWrapper.__init__(self, env)
         self.budget = ExplorationBudget(1, budget)
+        self._join(budget=self.budget)
 
-    def reset(self, **kwargs):
-        self.budget.reset()
-        return self.env.reset(**kwargs)
-
-    def step(self, action):
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        explore = float(info.get("reward_curiosity", 0.0)) + float(info.get("reward_progress", 0.0))
-        advanced = bool(info.get("stage_advanced", False))
-        info["reward_budget"] = float(self.budget.step([explore], [advanced])[0])
-        return obs, reward, terminated, truncated, info
+    def _step(self, obs, reward, info, out):
+        info.update(step_info(out, 0, "budget"))
+        return obs, reward
 
 
-class IntrinsicReward(gym.Wrapper, gym.utils.RecordConstructorArgs):
-    """Combines the terms below it: returns ``r_e + rho * (r_stage + r_cur + r_prog + r_budget)``.
+class IntrinsicReward(_ShapingWrapper, gym.utils.RecordConstructorArgs):
+    """Combines the terms of the stack: returns ``r_e + rho * (r_stage + r_cur + r_prog +
+    r_budget)``.
 
     Writes every key of :data:`~evovla_sb3.rewards.shaping.TERM_KEYS` into ``info`` (a term whose
-    wrapper is absent counts 0), ``reward_extrinsic`` being the reward the inner env returned.
+    wrapper is absent counts 0), ``reward_extrinsic`` being the reward the env under the stack's
+    innermost shaping wrapper returned.
 
     Args:
         env: the shaped env.
@@ -348,25 +392,26 @@ class IntrinsicReward(gym.Wrapper, gym.utils.RecordConstructorArgs):
             shaping (DualValuePPO applies rho itself).
 
     Example:
-        >>> env = IntrinsicReward(PoseCuriosity(StageAlignedReward(base_env, scorer, d)))
-        >>> _, reward, *_, info = env.step(action)
+        >>> from evovla_sb3.envs import make_env
+        >>> from evovla_sb3.rewards.compact import load_default_evaluator
+        >>> from evovla_sb3.stages.pipeline import load_shipped_dictionary
+        >>> sar = StageAlignedReward(make_env("stack", obs_mode="both", image_size=64),
+        ...                          load_default_evaluator("stack"),
+        ...                          load_shipped_dictionary("stack"))
+        >>> env = IntrinsicReward(PoseCuriosity(sar), rho=0.6)
+        >>> obs, info = env.reset(seed=0)
+        >>> _, reward, _, _, info = env.step(env.action_space.sample())
         >>> reward == info["reward_extrinsic"] + 0.6 * info["reward_intrinsic"]
         True
     """
 
     def __init__(self, env: gym.Env, rho: float = 0.6) -> None:
         gym.utils.RecordConstructorArgs.__init__(self, rho=rho)
-        gym.Wrapper.__init__(self, env)
+        _ShapingWrapper.__init__(self, env)
         self.rho = check_rho(rho)
+        self._join()
+        self.shaping.core.rho = self.rho
 
-    def step(self, action):
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        keys = ("reward_stage", "reward_curiosity", "reward_progress", "reward_budget")
-        terms = [float(info.get(k, 0.0)) for k in keys]
-        r_stage, r_cur, r_prog, r_budget = terms
-        shaped, intrinsic = combine(float(reward), r_stage, r_cur, r_prog, self.rho, r_budget)
-        for key in TERM_KEYS:
-            info.setdefault(key, 0.0)
-        info["reward_extrinsic"] = float(reward)
-        info["reward_intrinsic"] = float(intrinsic)
-        return obs, float(shaped), terminated, truncated, info
+    def _step(self, obs, reward, info, out):
+        info.update(step_info(out, 0, "combined"))
+        return obs, float(out["reward"][0])

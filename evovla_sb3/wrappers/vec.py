@@ -1,7 +1,8 @@
 """VecEvoVLAReward: the full EvoVLA reward over an SB3 VecEnv, one scorer call per step.
 
-Runs :class:`~evovla_sb3.rewards.shaping.EvoVLAShaping` (the same term objects the gymnasium
-wrappers hold, built for the VecEnv's ``n``) on the whole batch. On a done step it scores env
+Runs :class:`~evovla_sb3.rewards.shaping.EvoVLAShaping` for the VecEnv's ``n`` on the whole
+batch: the :class:`~evovla_sb3.rewards.shaping.ShapingStep` order the gymnasium wrapper stack
+runs with ``n_envs=1``, so both give the same rewards. On a done step it scores env
 ``i``'s ``infos[i]["terminal_observation"]`` (frames and, for observation-reading providers,
 poses), then resets that env's tracker, EMA, memory and POE history (DESIGN section 10); the
 observation keys it adds are written into the terminal observation too, so SB3's truncation
@@ -25,7 +26,7 @@ import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper
 
-from evovla_sb3.rewards.shaping import TERM_KEYS, EvoVLAShaping, ShapingConfig
+from evovla_sb3.rewards.shaping import STEP_INFO, EvoVLAShaping, ShapingConfig, step_info
 from evovla_sb3.wrappers.observation import (
     add_keys,
     extend_space,
@@ -35,9 +36,10 @@ from evovla_sb3.wrappers.observation import (
 from evovla_sb3.wrappers.providers import (
     ImageProvider,
     MissingPoseError,
-    ObservationImageProvider,
     PoseProvider,
+    default_image_provider,
     default_pose_provider,
+    pose_reader,
 )
 
 __all__ = ["VecEvoVLAReward"]
@@ -81,9 +83,7 @@ class VecEvoVLAReward(VecEnvWrapper):
             action_dim = int(np.prod(venv.action_space.shape))
             config = config.replace(poe=config.poe.replace(action_dim=action_dim))
         sub_envs = venv.envs if isinstance(venv, DummyVecEnv) else None
-        default_images = ObservationImageProvider(
-            ("image", "wrist_image")[: max(1, scorer.num_views)]
-        )
+        default_images = default_image_provider(scorer)
         self.image_providers = _per_env(
             image_provider, lambda env: default_images, venv.num_envs, sub_envs, "image"
         )
@@ -109,16 +109,9 @@ class VecEvoVLAReward(VecEnvWrapper):
 
     # ------------------------------------------------------------------ readers
     def _reader(self, observations: list, infos: list, terminal: np.ndarray | None):
-        def read(i: int, target):
-            provider = self.pose_providers[i]
-            if terminal is not None and terminal[i] and not provider.reads_observation:
-                return None  # the sub-env has reset: its terminal state is gone
-            pose = provider(observations[i], infos[i], target)
-            if pose is None:  # the provider cannot see them this step (e.g. a lost tag)
-                return None
-            return (*pose, provider.yaw_symmetry(target))
-
-        return read
+        if self.pose_providers is None:
+            return None
+        return pose_reader(self.pose_providers, observations, infos, terminal)
 
     def _extra(self, out: dict | None) -> dict:
         n = self.num_envs
@@ -140,8 +133,7 @@ class VecEvoVLAReward(VecEnvWrapper):
         n = self.num_envs
         infos = list(getattr(self.venv, "reset_infos", [{}] * n))
         per_env = [_env_obs(obs, i) for i in range(n)]
-        read = None if self.pose_providers is None else self._reader(per_env, infos, None)
-        self.shaping.observe_reset(np.ones(n, bool), read)
+        self.shaping.observe_reset(np.ones(n, bool), self._reader(per_env, infos, None))
         return add_keys(obs, self._extra(None))
 
     def step_async(self, actions: np.ndarray) -> None:
@@ -155,32 +147,20 @@ class VecEvoVLAReward(VecEnvWrapper):
         now = [_env_obs(obs, i) for i in range(n)]
         scored = [infos[i]["terminal_observation"] if dones[i] else now[i] for i in range(n)]
         images = np.stack([self.image_providers[i](scored[i], infos[i]) for i in range(n)])
-        read = None if self.pose_providers is None else self._reader(scored, infos, dones)
-        out = self.shaping.step(images, self._actions, rewards, read)
+        out = self.shaping.step(images, self._actions, rewards, self._reader(scored, infos, dones))
         extra = self._extra(out)
         if dones.any():
             # the keys as they were at the terminal step, then the reset envs' fresh ones
             terminal_extra = {k: v[dones] for k, v in extra.items()}
             # the reset envs' poses: their reset info (the step's info is the terminal one)
             reset_infos = list(getattr(self.venv, "reset_infos", infos))
-            reset_read = (
-                None if self.pose_providers is None else self._reader(now, reset_infos, None)
-            )
-            self.shaping.observe_reset(dones, reset_read)
+            self.shaping.observe_reset(dones, self._reader(now, reset_infos, None))
             extra["stage"] = self.shaping.stage.kappa.copy()
             if self.shaping.progress is not None:
                 extra["memory"][dones] = 0.0
                 extra["memory_mask"][dones] = 0
         for i in range(n):
-            info = infos[i]
-            for key in TERM_KEYS:
-                info[key] = float(out[key][i])
-            info["stage"] = int(out["stage"][i])
-            info["stage_scored"] = int(out["stage_scored"][i])
-            info["stage_score"] = float(out["stage_score"][i])
-            info["stage_advanced"] = bool(out["stage_advanced"][i])
-            info["progress_gate"] = float(out["progress_gate"][i])
-            info["stage_window_sum"] = float(out["stage_window_sum"][i])
+            infos[i].update(step_info(out, i, *STEP_INFO))
         for j, i in enumerate(np.flatnonzero(dones)):
             infos[i]["terminal_observation"] = add_keys(
                 infos[i]["terminal_observation"], {k: v[j] for k, v in terminal_extra.items()}
