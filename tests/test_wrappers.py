@@ -5,17 +5,29 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch as th
 from stable_baselines3.common.vec_env import DummyVecEnv
 from tiny_scorer import TinyScorer
 
 from evovla_sb3.envs import make_env
 from evovla_sb3.errors import InvalidConfigError
-from evovla_sb3.rewards.sar import StageCountMismatchError, StageTracker
-from evovla_sb3.rewards.shaping import INTRINSIC_TERMS, TERM_KEYS, ShapingConfig
+from evovla_sb3.rewards.memory import MemoryConfig
+from evovla_sb3.rewards.poe import POEConfig
+from evovla_sb3.rewards.sar import SARConfig, StageCountMismatchError, StageTracker
+from evovla_sb3.rewards.shaping import (
+    INTRINSIC_TERMS,
+    STEP_INFO,
+    TERM_KEYS,
+    ShapingConfig,
+    ShapingStackError,
+)
 from evovla_sb3.rewards.terms import StageTerm
+from evovla_sb3.rewards.threads import intra_op_threads
 from evovla_sb3.stages.dictionary import StageDictionary, Triplet
 from evovla_sb3.stages.pipeline import load_shipped_dictionary
 from evovla_sb3.wrappers import (
+    IntrinsicReward,
+    MemoryGatedProgress,
     MissingImageError,
     MissingPoseError,
     PoseCuriosity,
@@ -23,6 +35,7 @@ from evovla_sb3.wrappers import (
     VecEvoVLAReward,
     shape_env,
 )
+from evovla_sb3.wrappers.providers import InfoPoseProvider, PosesInInfo
 
 IMAGE = 32
 SMALL_POE = {"width": 32, "batch_size": 16, "replay_size": 256}
@@ -76,24 +89,148 @@ def test_full_stack_writes_every_key_and_combines_as_eq1(dictionary):
     assert scorer.text_encoder_calls == 2
 
 
-@pytest.mark.parametrize("budget", [None, 0.02])
-def test_vec_wrapper_matches_the_gymnasium_stack_step_for_step(dictionary, budget):
-    cfg = small_config(exploration_budget=budget)
-    gym_env = shape_env(stack_env(), TinyScorer(), dictionary, cfg)
-    venv = VecEvoVLAReward(DummyVecEnv([stack_env]), TinyScorer(), dictionary, cfg)
+#: one non-default value per ShapingConfig field (None: the ablation / no-budget / torch's threads
+#: variants too), each run through both entry points; every field must be here
+FIELD_CASES = {
+    "rho": {"rho": 0.25},
+    "sar": {  # every SARConfig field off its default, with a gate that fires within a few steps
+        "sar": SARConfig(
+            tau=0.1,
+            alpha=0.3,
+            window=3,
+            min_dwell=2,
+            gate_threshold=0.01,
+            theta=0.1,
+            lookahead=2,
+            smoothing=False,
+            use_hard_negatives=False,
+        )
+    },
+    "poe": {"poe": POEConfig(**SMALL_POE, lr=3e-3, eta=2.0, lambda_inverse=0.5, update_every=2)},
+    "poe=None": {"poe": None},
+    "memory": {
+        "memory": MemoryConfig(
+            **SMALL_MEM, lr=3e-3, write_rate=0.5, bptt_steps=4, progress_epsilon=0.01
+        )
+    },
+    "memory=None": {"memory": None},
+    "seed": {"seed": 7},
+    "device": {"device": "cuda" if th.cuda.is_available() else "cpu:0"},
+    "torch_threads": {"torch_threads": 2},
+    "torch_threads=None": {"torch_threads": None},
+    "exploration_budget": {"exploration_budget": 0.05},
+    "exploration_budget=None": {"exploration_budget": None},
+}
+#: the fields that say where the numbers are computed, not what they are
+PLACEMENT_FIELDS = ("device", "torch_threads")
+FIELD_STEPS, FIELD_EPISODE = 14, 6  # two episode ends: the reset paths are compared too
+POLICY_KEYS = ("stage", "memory", "memory_mask")
+
+
+def posed_stack_env():
+    # poses from info: the VecEnv sees the terminal states as the gymnasium stack does
+    return PosesInInfo(stack_env(max_episode_steps=FIELD_EPISODE))
+
+
+def field_config(case: str | None) -> ShapingConfig:
+    cfg = small_config()
+    for name, value in FIELD_CASES.get(case, {}).items():
+        setattr(cfg, name, value)
+    return cfg
+
+
+def _record(info: dict, reward, obs: dict, next_obs: dict) -> dict:
+    """One step as both entry points must report it: the info terms, the reward (as the VecEnv's
+    float32), the policy keys of the step's observation and of the one acted on next."""
+    terms = {key: info[key] for group in STEP_INFO.values() for key in group if key in info}
+    return {
+        **terms,
+        "reward": np.float32(reward),
+        **{f"obs.{k}": obs[k] for k in POLICY_KEYS if k in obs},
+        **{f"next.{k}": next_obs[k] for k in POLICY_KEYS if k in next_obs},
+    }
+
+
+def _gym_trace(dictionary, cfg: ShapingConfig) -> list[dict]:
+    env = posed_stack_env()
+    poses = InfoPoseProvider.for_discoverse(env.unwrapped.object_names)
+    env = shape_env(env, TinyScorer(), dictionary, cfg, pose_provider=poses)
+    env.reset(seed=3)
+    trace = []
+    for a in actions(FIELD_STEPS, seed=1):
+        obs, reward, terminated, truncated, info = env.step(a)
+        next_obs = env.reset()[0] if terminated or truncated else obs
+        trace.append(_record(info, reward, obs, next_obs))
+    env.close()
+    return trace
+
+
+def _vec_trace(dictionary, cfg: ShapingConfig) -> list[dict]:
+    venv = DummyVecEnv([posed_stack_env])
+    poses = InfoPoseProvider.for_discoverse(venv.envs[0].unwrapped.object_names)
+    venv = VecEvoVLAReward(venv, TinyScorer(), dictionary, cfg, pose_provider=poses)
     venv.seed(3)
-    gym_env.reset(seed=3)
-    vobs = venv.reset()
-    for a in actions(15, seed=1):
-        obs, reward, _, _, info = gym_env.step(a)
-        vobs, vreward, _, vinfos = venv.step(a[None])
-        for key in TERM_KEYS:
-            assert vinfos[0][key] == pytest.approx(info[key], rel=1e-6, abs=1e-9), key
-        assert vreward[0] == pytest.approx(reward, rel=1e-5, abs=1e-7)
-        np.testing.assert_allclose(vobs["memory"][0], obs["memory"], rtol=1e-5, atol=1e-6)
-        assert vobs["stage"][0] == obs["stage"]
-        if budget is None:
-            assert info["reward_budget"] == 0.0
+    venv.reset()
+    trace = []
+    for a in actions(FIELD_STEPS, seed=1):
+        vobs, rewards, dones, infos = venv.step(a[None])
+        next_obs = {k: v[0] for k, v in vobs.items()}
+        obs = infos[0]["terminal_observation"] if dones[0] else next_obs
+        trace.append(_record(infos[0], rewards[0], obs, next_obs))
+    venv.close()
+    return trace
+
+
+def _differs(trace: list[dict], other: list[dict]) -> bool:
+    return any(
+        not np.array_equal(a[k], b[k], equal_nan=True)
+        for a, b in zip(trace, other, strict=True)
+        for k in a.keys() & b.keys()
+    )
+
+
+def _callers_threads(cfg: ShapingConfig):
+    """Run at the reward models' own torch thread count, so that nothing switches it mid-step.
+
+    A caller at another count has the shaping switch torch's thread count around each
+    reward-model call while a world-model gradient step may be running in its worker thread;
+    measured on the 2-core machine, that flips the last bits (~1e-12) of ``r_cur`` in some runs,
+    in each entry point alone: a race of the overlap, not a difference of order.
+    """
+    return intra_op_threads(cfg.torch_threads)
+
+
+@pytest.fixture(scope="module")
+def default_trace(dictionary):
+    cfg = field_config(None)
+    with _callers_threads(cfg):
+        return _gym_trace(dictionary, cfg)
+
+
+@pytest.mark.parametrize("case", list(FIELD_CASES))
+def test_wrapper_stack_and_vec_wrapper_give_identical_rewards_for_each_config_field(
+    dictionary, default_trace, case
+):
+    """The gymnasium stack and VecEvoVLAReward run one step order (ShapingStep): with any
+    ShapingConfig field off its default, every reward, info term and policy key is bit-equal,
+    step for step, over two episode ends."""
+    cfg = field_config(case)
+    with _callers_threads(cfg):
+        ours, batched = _gym_trace(dictionary, cfg), _vec_trace(dictionary, cfg)
+    for t, (a, b) in enumerate(zip(ours, batched, strict=True)):
+        # the stack reports the keys of the wrappers it has (every term); the VecEnv all of them
+        assert set(TERM_KEYS) <= a.keys() <= b.keys(), t
+        for key in a:
+            np.testing.assert_array_equal(a[key], b[key], err_msg=f"step {t}: {key}")
+    if case.split("=")[0] not in PLACEMENT_FIELDS:  # (those may change the rounding only)
+        # the field reached the numbers: a field that both entry points ignored would match too
+        assert _differs(ours, default_trace), case
+    if case == "sar":
+        assert any(step["stage_advanced"] for step in ours)  # target switches are compared too
+
+
+def test_the_field_cases_cover_every_shaping_config_field():
+    assert {case.split("=")[0] for case in FIELD_CASES} == set(ShapingConfig.model_fields)
 
 
 def test_vec_episode_end_scores_terminal_obs_and_resets_that_env(dictionary):
@@ -168,6 +305,32 @@ def test_spec_records_the_wrapper_stack(dictionary):
         "CappedExploration",  # the default exploration budget
         "IntrinsicReward",
     ]
+
+
+def test_the_terms_run_in_one_order_however_the_wrappers_are_stacked(dictionary):
+    """POE reads the active stage's target from SAR whether SAR is wrapped below or above it."""
+    cfg = small_config()
+    below = PoseCuriosity(StageAlignedReward(stack_env(), TinyScorer(), dictionary), config=cfg.poe)
+    above = StageAlignedReward(PoseCuriosity(stack_env(), config=cfg.poe), TinyScorer(), dictionary)
+    for env in (below, above):
+        env.reset(seed=0)
+    for a in actions(6):
+        infos = [env.step(a)[-1] for env in (below, above)]
+        for key in ("reward_stage", "stage", "reward_curiosity", "reward_progress_base"):
+            assert infos[0][key] == infos[1][key], key
+
+
+def test_a_wrapper_applied_twice_or_the_memory_without_sar_is_refused(dictionary):
+    env = PoseCuriosity(StageAlignedReward(stack_env(), TinyScorer(), dictionary))
+    with pytest.raises(ShapingStackError, match="already wrapped in PoseCuriosity"):
+        PoseCuriosity(env)
+    with pytest.raises(InvalidConfigError, match="rho"):
+        IntrinsicReward(env, rho=-1.0)
+    shaped = IntrinsicReward(env)  # the constructors that failed left the stack as it was
+    with pytest.raises(ShapingStackError, match="already wrapped in IntrinsicReward"):
+        IntrinsicReward(shaped)
+    with pytest.raises(TypeError, match="needs a StageAlignedReward below it"):
+        MemoryGatedProgress(PoseCuriosity(stack_env()))
 
 
 def test_env_without_images_is_refused_with_the_fix(dictionary):
