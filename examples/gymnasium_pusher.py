@@ -6,11 +6,13 @@ with the shipped 3-stage ``pusher`` dictionary, runs a seeded scripted arm motio
 controller cycling through waypoints) or random torques, and prints each term's mean reward per
 step and the POE forward loss at the start vs the end.
 
-No evaluator has been calibrated on Pusher yet, so the default scorer is the compact
-evaluator's architecture (one view) with **random weights**: the run is labelled UNCALIBRATED,
-and its stage rewards say nothing about the task. ``--scorer openclip --pretrained PATH`` scores
-with a local open_clip checkpoint instead (omitted: random weights, also uncalibrated);
-``--evaluator CKPT`` loads a one-view compact evaluator trained by ``evovla calibrate``.
+The default scorer is the compact evaluator's architecture (one view) with **random weights**:
+the run is labelled UNCALIBRATED, and its stage rewards say nothing about the task.
+``--evaluator CKPT`` loads a one-view compact evaluator trained by ``evovla calibrate`` for this
+dictionary. The whole any-env path (demonstrations, a discovered dictionary, a calibrated
+evaluator, shaped vs plain PPO) is ``examples/pusher_any_env.py`` (docs/any_env.md).
+``--scorer openclip --pretrained PATH`` scores with a local open_clip checkpoint instead
+(omitted: random weights, also uncalibrated).
 
 Usage::
 

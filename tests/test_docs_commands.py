@@ -108,7 +108,18 @@ SCALES: dict[tuple[str, ...], dict[str, str]] = {
     ("python", "examples/gymnasium_pusher.py"): {"--steps": "40"},
     ("python", "bench/env_throughput.py"): {"--steps": "20"},
     ("python", "bench/stage_discovery.py"): {"--episodes": "1"},
-}
+    ("python", "examples/pusher_any_env.py"): {
+        "--episodes": "3", "--steps": "32", "--seeds": "1", "--n-envs": "1",
+        "--eval-every": "32", "--eval-episodes": "1", "--epochs": "1", "--n-steps": "32",
+    },
+}  # fmt: skip
+#: what ``evovla train --env`` runs get on top: one env, one 32-step rollout, one episode
+ENV_TRAIN = [
+    "--total-steps", "32", "--set", "n_envs=1", "--set", "ppo.n_steps=32",
+    "--set", "ppo.batch_size=32", "--set", "eval_episodes=1",
+]  # fmt: skip
+#: the gym env of the any-env commands (docs/any_env.md) and its shipped inputs' names
+ENV_ID, ENV_INPUTS = "EvoVLA/SparsePusher-v0", "pusher"
 #: what deploy's unseen-task protocol (``--finetune-steps``) gets on top: the tiny config
 FINETUNE = {"--finetune-steps": "32", "--config": "tiny.json", "--cache": "cache"}
 #: image side of the demos made as inputs; what ``demos collect`` is scaled to
@@ -215,6 +226,8 @@ def scale(tokens) -> list[str]:
         argv[0] = "python"
     for option, value in SCALES.get(_prefix(argv), {}).items():
         _set_option(argv, option, value)
+    if argv[:2] == ["evovla", "train"] and "--env" in argv:
+        argv = [*argv, *ENV_TRAIN]
     if argv[:2] == ["evovla", "deploy"] and "--finetune-steps" in argv:
         for option, value in FINETUNE.items():
             _set_option(argv, option, value)
@@ -262,6 +275,40 @@ class Inputs:
             discover_folder(task, self.demos(task)).save(path)
         return path
 
+    def env_demos(self) -> Path:
+        from rich.console import Console
+
+        from evovla_sb3.data.env_demos import collect_env_demos
+
+        folder = self.root / "env_demos"
+        if not folder.exists():
+            console = Console(stderr=True, quiet=True)
+            collect_env_demos(ENV_ID, 3, folder, image_size=DEMO_IMAGE_SIZE, console=console)
+        return folder
+
+    def env_dictionary(self) -> Path:
+        from evovla_sb3.stages.pipeline import discover_env_folder
+
+        path = self.root / "env_dictionary.json"
+        if not path.exists():
+            discover_env_folder(self.env_demos()).save(path)
+        return path
+
+    def env_evaluator(self) -> Path:
+        from evovla_sb3.data.env_demos import load_env_demos
+        from evovla_sb3.rewards.calibration import CalibrationConfig
+        from evovla_sb3.rewards.env_calibration import calibrate_env
+        from evovla_sb3.stages.dictionary import load_dictionary
+
+        path = self.root / "env_evaluator.pt"
+        if not path.exists():
+            demos, dictionary = (
+                load_env_demos(self.env_demos()),
+                load_dictionary(self.env_dictionary()),
+            )
+            calibrate_env(demos, dictionary, CalibrationConfig(epochs=1))[0].save(path)
+        return path
+
     def tiny_config(self) -> Path:
         from conftest import TINY_TRAIN
 
@@ -285,6 +332,12 @@ class Inputs:
             return
         task = _option(argv, "--task") or "stack"
         wanted = {"--demos": self.demos, "--dictionary": self.dictionary}
+        if "--env" in argv or ENV_INPUTS in (_option(argv, "--demos") or ""):
+            wanted = {
+                "--demos": lambda _: self.env_demos(),
+                "--dictionary": lambda _: self.env_dictionary(),
+                "--evaluator": lambda _: self.env_evaluator(),
+            }
         if argv[1:3] == ["stages", "check"]:
             name = Path(argv[3]).stem
             self._copy(self.dictionary(name if name in _tasks() else "stack"), cwd / argv[3])

@@ -88,7 +88,6 @@ def _table(report: dict) -> Table:
 
 
 def calibrate_command(
-    task: Annotated[TaskName, typer.Option(help="Discoverse-L task.")],
     demos: Annotated[Path, typer.Option(help="Demonstration folder (`evovla demos collect`).")],
     dictionary: Annotated[Path, typer.Option(help="Stage dictionary JSON (with event labels).")],
     out: Annotated[Path, typer.Option(help="Checkpoint file to write (atomically).")],
@@ -104,22 +103,32 @@ def calibrate_command(
     json_out: Annotated[
         bool, typer.Option("--json", help="Print one JSON line with the held-out figures last.")
     ] = False,
+    task: Annotated[
+        TaskName | None,
+        typer.Option(help="Discoverse-L task (not for folders of `evovla demos collect --env`)."),
+    ] = None,
 ) -> None:
     """Train the compact evaluator on DEMOS labelled by DICTIONARY's discovered segmentation.
 
     Adds near-miss frames from scripted perturbations of the expert (hover, open early, wrong
     object) as hard negatives, holds out 20% of the demonstrations, and reports on them.
 
+    A folder of any gym env (`evovla demos collect --env`) needs no --task: its frames are
+    segmented by the dictionary's pose events, and no near misses are rendered (docs/any_env.md).
+
     Exit 0 when the checkpoint is written, 2 on bad input (missing folder or dictionary, task
     mismatch, dictionary without one event label per stage).
     """
-    from evovla_sb3.data.demos import DemosError, load_demos
+    from evovla_sb3.data.demos import DemosError, load_demos, read_manifest
     from evovla_sb3.rewards.calibration import CalibrationConfig, calibrate
     from evovla_sb3.stages.dictionary import StageDictionaryError
 
     console = Console(stderr=True)
     try:
-        manifest, stage_dict = validate_inputs(task.value, demos, dictionary, out)
+        name = task.value if task is not None else read_manifest(demos).task
+        manifest, stage_dict = validate_inputs(name, demos, dictionary, out)
+        if task is None and manifest.kind != "env":
+            raise CalibrateInputError(f"{demos} holds the task {name!r}: pass --task {name}")
     except (DemosError, StageDictionaryError, CalibrateInputError) as err:
         raise _fail(console, err) from err
     config = CalibrationConfig(epochs=epochs, seed=seed, hard_negatives=hard_negatives)
@@ -131,16 +140,29 @@ def calibrate_command(
     )
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", category=UserWarning, module=r"minari(\.|$)")
-        loaded = load_demos(demos)
+        if manifest.kind == "env":
+            from evovla_sb3.data.env_demos import load_env_demos
+
+            loaded = load_env_demos(demos)
+        else:
+            loaded = load_demos(demos)
     with Progress(*columns, console=console) as progress:
-        evaluator, report = calibrate(
-            task.value,
-            loaded,
-            stage_dict,
-            config,
-            image_size=manifest.image_size,
-            progress=progress,
-        )
+        if manifest.kind == "env":
+            from evovla_sb3.rewards.env_calibration import calibrate_env
+
+            try:
+                evaluator, report = calibrate_env(loaded, stage_dict, config, progress)
+            except ValueError as err:
+                raise _fail(console, err) from err
+        else:
+            evaluator, report = calibrate(
+                name,
+                loaded,
+                stage_dict,
+                config,
+                image_size=manifest.image_size,
+                progress=progress,
+            )
     evaluator.metadata["demos_dir"] = str(demos)
     evaluator.metadata["dataset_id"] = manifest.dataset_id
     evaluator.save(out)
@@ -149,7 +171,7 @@ def calibrate_command(
     if json_out:
         result = {
             "out": str(out),
-            "task": task.value,
+            "task": name,
             "num_stages": report["num_stages"],
             "demos": report["demos"],
             "heldout_demos": report["heldout_demos"],

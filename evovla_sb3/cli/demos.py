@@ -44,7 +44,6 @@ def _fail(console: Console, err: Exception) -> typer.Exit:
 
 @app.command("collect")
 def collect_command(
-    task: Annotated[TaskName, typer.Option(help="Discoverse-L task.")],
     out: Annotated[
         Path,
         typer.Option(
@@ -64,33 +63,60 @@ def collect_command(
     json_out: Annotated[
         bool, typer.Option("--json", help="Print one JSON line with the results last on stdout.")
     ] = False,
+    task: Annotated[TaskName | None, typer.Option(help="Discoverse-L task.")] = None,
+    env: Annotated[
+        str | None,
+        typer.Option(help="Instead of --task: a gymnasium id with a registered EnvAdapter."),
+    ] = None,
+    policy: Annotated[
+        str | None,
+        typer.Option(
+            help="With --env: 'module:factory', factory(env, rng) -> (obs -> action) "
+            "(default: the adapter's scripted expert)."
+        ),
+    ] = None,
 ) -> None:
-    """Collect EPISODES scripted-expert demonstrations of TASK into the Minari dataset root OUT.
+    """Collect EPISODES demonstrations of TASK (or of any gym --env) into the folder OUT.
 
-    Crash-safe: each finished episode is committed atomically; after an interruption, rerun.
+    TASK: the scripted expert; crash-safe: each finished episode is committed atomically, and a
+    rerun continues where it stopped, giving the same episodes as an uninterrupted run.
 
-    The rerun continues where it stopped and gives the same episodes as an uninterrupted run.
+    --env: the adapter's expert or --policy; frames and poses go into the Minari infos
+    (docs/any_env.md); an interrupted collection is redone by the rerun.
 
-    Exit 0 when done (or already complete), 2 when OUT holds a different collection.
+    Exit 0 when done (or already complete), 2 on bad input or when OUT holds a different
+    collection.
     """
     from evovla_sb3.data.collect import collect_demos  # heavy imports only when collecting
+    from evovla_sb3.errors import EvoVLAError
 
     console = Console(stderr=True)
+    if (task is None) == (env is None):
+        raise _fail(console, DemosError("give exactly one of --task (built-in) and --env (gym id)"))
     start = time.perf_counter()
     try:
         with warnings.catch_warnings():
             # Minari asks for an author, e-mail and code permalink: noise for a local dataset
             warnings.filterwarnings("ignore", category=UserWarning, module=r"minari(\.|$)")
-            manifest = collect_demos(
-                task.value,
-                episodes,
-                out,
-                seed=seed,
-                pacing=pacing.value,
-                image_size=image_size,
-                console=console,
-            )
-    except (DemosError, UnknownTaskError) as err:
+            if env is not None:
+                from evovla_sb3.data.env_demos import collect_env_demos
+
+                factory, name = _policy(policy)
+                manifest = collect_env_demos(
+                    env, episodes, out, seed=seed, policy=factory, policy_name=name,
+                    image_size=min(image_size, 256), console=console,
+                )  # fmt: skip
+            else:
+                manifest = collect_demos(
+                    task.value,
+                    episodes,
+                    out,
+                    seed=seed,
+                    pacing=pacing.value,
+                    image_size=image_size,
+                    console=console,
+                )
+    except (EvoVLAError, UnknownTaskError) as err:
         raise _fail(console, err) from err
     seconds = time.perf_counter() - start
     size_mb = _size_mb(out)
@@ -118,6 +144,19 @@ def collect_command(
             "pacing": manifest.pacing,
         }
         typer.echo(json.dumps(result))
+
+
+def _policy(spec: str | None):
+    """``module:attr`` -> (the policy factory, its name); None -> (None, "expert")."""
+    if spec is None:
+        return None, "expert"
+    import importlib
+
+    module, _, attr = spec.partition(":")
+    try:
+        return getattr(importlib.import_module(module), attr), attr
+    except (ImportError, AttributeError, ValueError) as err:
+        raise DemosError(f"--policy {spec}: cannot load it ({err}); give module:factory") from err
 
 
 def _total_steps(root: Path) -> int:

@@ -17,6 +17,7 @@ from evovla_sb3.stages.dictionary import StageDictionaryError, load_dictionary
 from evovla_sb3.stages.pipeline import (
     BACKENDS,
     DISCOVERY_DEMOS,
+    discover_env_folder,
     discover_folder,
     recall_folder,
     regenerate_shipped,
@@ -97,7 +98,6 @@ def _fail(console: Console, err: Exception, code: int = 2):
 
 @app.command("discover")
 def discover_command(
-    task: Annotated[TaskName, typer.Option(help="Discoverse-L task of the demonstrations.")],
     demos: Annotated[Path, typer.Option(help="Demonstration folder (evovla demos collect).")],
     out: Annotated[Path, typer.Option(help="Stage dictionary JSON to write.", dir_okay=False)],
     backend: Annotated[
@@ -109,15 +109,25 @@ def discover_command(
     json_out: Annotated[
         bool, typer.Option("--json", help="Print one JSON line on stdout.")
     ] = False,
+    task: Annotated[
+        TaskName | None,
+        typer.Option(help="Discoverse-L task of the demonstrations (not for --env folders)."),
+    ] = None,
 ) -> None:
-    """Discover the stage dictionary of TASK from the demonstrations in DEMOS and QC it.
+    """Discover the stage dictionary from the demonstrations in DEMOS and QC it.
+
+    A built-in task's folder needs --task; a folder of any gym env (`evovla demos collect
+    --env`) needs none: its stages come from the recorded poses (offline backend only).
 
     Exit 0 when the written dictionary is QC-clean, 1 when it has QC problems (listed on stderr),
     2 on bad input (missing folder, wrong task, no API key for gemini).
     """
     console = Console(stderr=True, highlight=False, soft_wrap=True)
     try:
-        dictionary = discover_folder(task.value, demos, backend.value, num_videos)
+        if task is None:
+            dictionary = discover_env_folder(demos, backend.value)
+        else:
+            dictionary = discover_folder(task.value, demos, backend.value, num_videos)
     except (EvoVLAError, ValueError) as err:
         _fail(console, err)
     dictionary.save(out)
@@ -133,7 +143,7 @@ def discover_command(
             json.dumps(
                 {
                     "out": str(out),
-                    "task": task.value,
+                    "task": dictionary.task_name,
                     "backend": backend.value,
                     "num_stages": dictionary.num_stages,
                     "qc_clean": not problems,

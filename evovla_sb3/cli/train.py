@@ -137,6 +137,32 @@ def train_command(
             "--print-config", help="Print the resolved config as JSON (a valid --config) and exit."
         ),
     ] = False,
+    env: Annotated[
+        str | None,
+        typer.Option(
+            help="Any gymnasium id with a registered EnvAdapter (module:ID imports module): "
+            "SB3 PPO on it instead of a built-in task (docs/any_env.md)."
+        ),
+    ] = None,
+    dictionary: Annotated[
+        Path | None,
+        typer.Option(
+            help="With --env: stage dictionary (evovla stages discover --env).", dir_okay=False
+        ),
+    ] = None,
+    evaluator: Annotated[
+        Path | None,
+        typer.Option(
+            help="With --env: compact evaluator (evovla calibrate --env).", dir_okay=False
+        ),
+    ] = None,
+    shaped: Annotated[
+        bool | None,
+        typer.Option(
+            "--shaped/--no-shaped",
+            help="With --env: add the EvoVLA shaping (default: when both files are given).",
+        ),
+    ] = None,
 ) -> None:
     """Train a policy: demos, stage dictionary, evaluator (cached), BC warm start, PPO, report.
 
@@ -145,6 +171,27 @@ def train_command(
     out-of-range value, a --resume checkpoint of another task or policy shape, a missing
     demos folder), checked before any work.
     """
+    if env is not None:
+        from evovla_sb3.cli.train_env import build_env_config, run_env_training
+
+        if task is not None or baseline is not None or ablation or resume or track != "none":
+            raise typer.BadParameter(
+                "--task, --baseline, --ablation, --resume and --track are for the built-in "
+                "tasks; with --env give --dictionary, --evaluator, --set",
+                param_hint="--env",
+            )
+        try:
+            cfg = build_env_config(
+                env, config, dictionary, evaluator, shaped, total_steps, seed, overrides
+            )
+        except EvoVLAError as err:
+            Console(stderr=True).print(f"error: {err}", markup=False, highlight=False)
+            raise typer.Exit(2) from err
+        out = out if out != Path("runs/evovla") else Path("runs") / "env"
+        run_env_training(cfg, out, json_out, print_config)
+        return
+    if dictionary is not None or evaluator is not None or shaped is not None:
+        raise typer.BadParameter("only with --env", param_hint="--dictionary/--evaluator/--shaped")
     from evovla_sb3.training.pipeline import run_training, validate_run
     from evovla_sb3.training.tracking import TRACKERS, check_tracker, record_report, tracking
 

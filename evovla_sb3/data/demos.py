@@ -4,7 +4,7 @@ A demonstration folder (``--out`` of ``evovla demos collect``, ``--demos`` every
 Minari dataset root::
 
     DIR/
-      manifest.json                  task, seed, episodes, pacing, image size, dataset id
+      manifest.json                  task, seed, episodes, pacing, image size, dataset id, kind
       evovla/<task>/<name>-v0/       the Minari dataset: observations (image, wrist_image,
                                      proprio, state), actions, rewards, terminations,
                                      truncations, infos (is_success, unstable), per-episode seeds
@@ -56,6 +56,10 @@ class Manifest:
     envs_version: str = ""
     #: the scene edits the episodes were rendered with (e.g. a robot's AprilTags), as written
     scene: str = ""
+    #: ``"task"`` (a built-in task's scripted expert) or ``"env"`` (any gymnasium env, written by
+    #: :func:`evovla_sb3.data.env_demos.collect_env_demos`: ``task`` is then the env id and
+    #: ``pacing`` the policy's name)
+    kind: str = "task"
     complete: bool = False
 
     def request(self) -> dict:

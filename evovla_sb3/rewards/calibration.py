@@ -124,9 +124,9 @@ class FrameSet:
         )
 
     @staticmethod
-    def empty(size: int) -> FrameSet:
+    def empty(size: int, views: int = 2) -> FrameSet:
         return FrameSet(
-            np.zeros((0, 2, size, size, 3), np.uint8),
+            np.zeros((0, views, size, size, 3), np.uint8),
             np.zeros(0, np.int64),
             np.zeros(0, bool),
             np.zeros(0, np.int64),
@@ -501,10 +501,7 @@ def calibrate(
     config = config or CalibrationConfig()
     start = time.perf_counter()
     size = config.model.image_size
-    texts = TextIndex.of(dictionary).texts
     frames, skipped = demo_frames(demos, dictionary, task, size)
-    held = split_groups(frames.group, config.holdout, config.seed)
-    test_mask = np.isin(frames.group, list(held))
     timing = {"demo_frames": round(time.perf_counter() - start, 1)}
     nm = FrameSet.empty(size)
     episodes = config.near_miss_episodes if config.hard_negatives else 0
@@ -523,6 +520,38 @@ def calibrate(
             scene_edits,
         )
         timing["near_miss"] = round(time.perf_counter() - t0, 1)
+    evaluator, report = fit_evaluator(task, dictionary, frames, nm, config, progress, timing, start)
+    report.update(demos=len(demos), demos_unsegmented=skipped)
+    return evaluator, report
+
+
+def fit_evaluator(
+    task: str,
+    dictionary,
+    frames: FrameSet,
+    near_miss: FrameSet,
+    config: CalibrationConfig,
+    progress=None,
+    timing: dict | None = None,
+    start: float | None = None,
+) -> tuple[CompactEvaluator, dict]:
+    """Train a compact evaluator on labelled frames (any env's) and measure it held out.
+
+    Demonstrations (``frames.group``) and near-miss episodes are split by group with
+    :func:`split_groups`; ``config.model.num_views`` must match the frames' views.
+    Returns the evaluator (its ``metadata`` is the report) and the report.
+    """
+    start = time.perf_counter() if start is None else start
+    timing = dict(timing or {})
+    nm = near_miss
+    if frames.images.shape[1] != config.model.num_views:
+        raise ValueError(
+            f"the frames have {frames.images.shape[1]} views but the evaluator reads "
+            f"{config.model.num_views} (CompactConfig.num_views)"
+        )
+    texts = TextIndex.of(dictionary).texts
+    held = split_groups(frames.group, config.holdout, config.seed)
+    test_mask = np.isin(frames.group, list(held))
     nm_held = split_groups(nm.group, config.holdout, config.seed + 1)
     nm_test = np.isin(nm.group, list(nm_held))
     with torch.random.fork_rng():
@@ -554,8 +583,6 @@ def calibrate(
     report = {
         "task": task,
         "num_stages": dictionary.num_stages,
-        "demos": len(demos),
-        "demos_unsegmented": skipped,
         "heldout_demos": sorted(held),
         "train_frames": int(len(train)),
         "near_miss_train_frames": int(len(nm_train)),

@@ -14,7 +14,7 @@ object names.
 from __future__ import annotations
 
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -179,8 +179,15 @@ def segment(
 ) -> list[int] | None:
     """Segment a demonstration into the stages of a discovered event sequence (a dictionary's
     ``events``)."""
+    return segment_events(detect_events(demo, object_names), reference)
+
+
+def segment_events(events: list[Event], reference: Sequence[str]) -> list[int] | None:
+    """Stage ends of one demonstration's detected ``events`` aligned to a dictionary's
+    ``events`` (any detector's: the tasks' here, any env's in :mod:`~evovla_sb3.stages.
+    pose_events`); None if they cannot be aligned."""
     labels, firsts = expand(reference)
-    ends = aligned_ends(detect_events(demo, object_names), labels)
+    ends = aligned_ends(events, labels)
     return None if ends is None else stage_ends(ends, firsts)
 
 
@@ -268,23 +275,47 @@ def discover_offline(
     if not demos:
         raise ValueError("discover_offline needs at least one demonstration")
     events = [detect_events(d, object_names) for d in demos]
+
+    def describe_all(exemplar: list[Event]) -> list[Triplet]:
+        described = [
+            describe(
+                ev,
+                exemplar[k - 1] if k else None,
+                exemplar[k + 1] if k + 1 < len(exemplar) else None,
+            )
+            for k, ev in enumerate(exemplar)
+        ]
+        return distinguish(described, exemplar)
+
+    return dictionary_from_events(
+        events, [d.index for d in demos], describe_all, task_name, task_description
+    )
+
+
+def dictionary_from_events(
+    events: Sequence[list[Event]],
+    indices: Sequence[int],
+    describe_all: Callable[[list[Event]], list[Triplet]],
+    task_name: str,
+    task_description: str,
+) -> StageDictionary:
+    """The stage dictionary of per-demonstration event lists (any detector's).
+
+    The most common label sequence is the stage list; ``describe_all`` words its exemplar's
+    events (one triplet each); consecutive events that read the same become one stage; every
+    demonstration that aligns to the list gets its boundaries.
+    """
     labels = [tuple(e.label for e in ev) for ev in events]
     reference, _ = Counter(labels).most_common(1)[0]
     exemplar = events[labels.index(reference)]
-    described = [
-        describe(
-            ev, exemplar[k - 1] if k else None, exemplar[k + 1] if k + 1 < len(exemplar) else None
-        )
-        for k, ev in enumerate(exemplar)
-    ]
-    described = distinguish(described, exemplar)
+    described = describe_all(exemplar)
     runs = merge_repeats(described)
     firsts = [run[0] for run in runs]
     boundaries = {}
-    for demo, ev in zip(demos, events, strict=True):
+    for index, ev in zip(indices, events, strict=True):
         ends = aligned_ends(ev, reference)
         if ends is not None:
-            boundaries[f"episode_{demo.index:04d}"] = stage_ends(ends, firsts)
+            boundaries[f"episode_{index:04d}"] = stage_ends(ends, firsts)
     return StageDictionary(
         task_name=task_name,
         task_description=task_description,

@@ -70,6 +70,29 @@ def discover_folder(
     return discover_with_gemini(task, cls.instruction, videos, client=client)
 
 
+def discover_env_folder(demos_dir: str | Path, backend: str = "offline") -> StageDictionary:
+    """Discover the stage dictionary of a gym env's demonstration folder from its poses.
+
+    Raises :class:`DemosError` for a built-in task's folder (those need ``--task``) or a
+    backend other than ``offline`` (Gemini reads the tasks' videos).
+    """
+    from evovla_sb3.data.env_demos import KIND, load_env_demos
+    from evovla_sb3.integrations.adapter import adapter_for
+    from evovla_sb3.stages.pose_events import discover_env
+
+    manifest = read_manifest(demos_dir)
+    if manifest.kind != KIND:
+        raise DemosError(
+            f"{demos_dir} holds demonstrations of the task {manifest.task!r}: pass "
+            f"--task {manifest.task}"
+        )
+    if backend != "offline":
+        raise DemosError(f"--backend {backend}: a gym env's folder is discovered offline only")
+    adapter = adapter_for(manifest.task)
+    demos = load_env_demos(demos_dir)
+    return discover_env(demos, manifest.task, adapter.instruction, adapter.objects)
+
+
 def discovered_ends(dictionary: StageDictionary, demos: list[Demo], object_names) -> list:
     """Per demo, the last step of each of the dictionary's stages (None if unsegmentable).
 
