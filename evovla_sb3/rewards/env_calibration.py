@@ -47,10 +47,10 @@ def env_discovered_ends(dictionary, demos: Sequence) -> list[list[int] | None]:
 
 def env_demo_frames(demos: Sequence, dictionary, size: int) -> tuple[FrameSet, list[int]]:
     """The demonstrations' frames labelled by the discovered segmentation, and the indices of
-    those the dictionary could not segment (left out)."""
+    those left out: the dictionary could not segment them, or they never succeed."""
     parts, skipped = [], []
     for demo, ends in zip(demos, env_discovered_ends(dictionary, demos), strict=True):
-        if ends is None:
+        if ends is None or not demo.success.any():  # a failed demo's end is not "done"
             skipped.append(demo.index)
             continue
         stage, completion = segment_labels(ends, len(demo.frames))

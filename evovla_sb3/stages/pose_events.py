@@ -44,7 +44,7 @@ MIN_DISPLACEMENT = 0.02  # m: a motion that moves an object less than this is a 
 ARRIVE_PATH = 0.05  # m of end-effector path for a move to end in an ``arrive``
 GRIP_CHANGE = 0.005  # m: an opening change this large is a closing / opening
 ON = 0.05  # m (xy): an object this close to another one's origin is "on" it
-END_MARGIN = 6  # steps: later events would leave a last stage shorter than QC's minimum
+MIN_GAP = 6  # steps: QC's shortest stage; events closer than this to the next are dropped
 
 
 def _object_runs(speed: np.ndarray) -> list[tuple[int, int]]:
@@ -110,11 +110,11 @@ def detect_pose_events(
             for start, end in _runs(mask):
                 if abs(opening[end + 1] - opening[start]) >= GRIP_CHANGE:
                     raw.append(Event(int(end), kind, obj=_nearest(tcp[end + 1], pos, end + 1)))
-    raw = _approach_ends(sorted((e for e in raw if e.step < last - END_MARGIN), key=_step))
+    raw = _approach_ends(sorted((e for e in raw if e.step < last), key=_step))
     # the demonstration ends with the object it moved most where the task wants it
     final = max(pos, key=lambda n: float(np.linalg.norm(pos[n][-1] - pos[n][0])))
     gap = np.linalg.norm(pos[final][-1, :2] - tcp[-1, :2])
-    return [*raw, Event(last, "end", obj=final, offset=float(gap))]
+    return _spaced([*raw, Event(last, "end", obj=final, offset=float(gap))])
 
 
 def _step(event: Event) -> int:
@@ -122,17 +122,33 @@ def _step(event: Event) -> int:
 
 
 def _approach_ends(events: list[Event]) -> list[Event]:
-    """Only the last ``arrive`` before each contact (``touch`` or ``closed``): the end of the
-    approach. Other stops (a controller's pauses on the way, re-alignments while pushing) differ
-    between demonstrations and would give each its own stage list."""
-    out = []
-    for k, event in enumerate(events):
+    """Only one ``arrive`` before each contact (``touch`` or ``closed``): the last stop at least
+    :data:`MIN_GAP` steps before it, the end of the approach. Other stops (a controller's pauses
+    on the way, re-alignments while pushing, a stop just above the contact) differ between
+    demonstrations and would give each its own stage list."""
+    out: list[Event] = []
+    pending: list[Event] = []  # arrives since the last contact
+    for event in events:
         if event.kind == "arrive":
-            following = events[k + 1] if k + 1 < len(events) else None
-            if following is None or following.kind not in ("touch", "closed"):
-                continue
+            pending.append(event)
+            continue
+        if event.kind in ("touch", "closed"):
+            early = [a for a in pending if event.step - a.step >= MIN_GAP]
+            if early:
+                out.append(early[-1])
+        pending = []
         out.append(event)
     return out
+
+
+def _spaced(events: list[Event]) -> list[Event]:
+    """Drop each event less than :data:`MIN_GAP` steps before the next one kept (walking back
+    from the end, which stays): every stage then lasts QC's minimum in every demonstration."""
+    kept = [events[-1]]
+    for event in reversed(events[:-1]):
+        if kept[-1].step - event.step >= MIN_GAP:
+            kept.append(event)
+    return kept[::-1]
 
 
 def _cm(metres: float | None) -> int:
@@ -191,7 +207,8 @@ def discover_env(
     """Discover a stage dictionary from demonstrations of any env (no ground truth, no network).
 
     Args:
-        demos: :func:`evovla_sb3.data.env_demos.load_env_demos` output.
+        demos: :func:`evovla_sb3.data.env_demos.load_env_demos` output; those that never
+            succeed are left out (unless none succeeds).
         task_name: written into the dictionary (the env id).
         task_description: the instruction (the adapter's).
         objects: the objects whose poses count (default: every recorded one).
@@ -202,6 +219,9 @@ def discover_env(
         missing = [o for o in objects if o not in demos[0].poses]
         if missing:
             raise ValueError(f"the demonstrations record no poses of {missing}")
+    # a demonstration that never succeeds does not end where the task does: its last stage
+    # would teach the wrong "done"
+    demos = [d for d in demos if d.success.any()] or list(demos)
     events = [_events_of(d) for d in demos]
 
     def describe_all(exemplar: list[Event]) -> list[Triplet]:
