@@ -198,3 +198,17 @@ def test_cli_discovers_and_calibrates_an_env_folder_without_task(pusher_demos, t
         ["stages", "discover", "--task", "stack", "--demos", str(pusher_demos), "--out", str(out)],
     )
     assert result.exit_code == 2 and "SparsePusher" in result.output
+
+
+def test_task_commands_refuse_an_env_folder_with_the_fix(pusher_demos):
+    result = runner.invoke(app, ["demos", "stats", "--demos", str(pusher_demos)])
+    assert result.exit_code == 2 and "load_env_demos" in result.output
+    from evovla_sb3.stages.pipeline import shipped_dictionary_path
+
+    stack = str(shipped_dictionary_path("stack"))
+    result = runner.invoke(
+        app,
+        ["stages", "recall", "--task", "stack", "--dictionary", stack,
+         "--demos", str(pusher_demos)],
+    )  # fmt: skip
+    assert result.exit_code == 2 and "without --task" in result.output

@@ -153,6 +153,15 @@ def _minari_root(path: Path):
             os.environ["MINARI_DATASETS_PATH"] = old
 
 
+def install_dataset(root: Path, build: Path, dataset_id: str) -> Path:
+    """Move the Minari dataset built under ``build`` to ``root / dataset_id`` (one rename)."""
+    final = root / dataset_id
+    shutil.rmtree(final, ignore_errors=True)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    os.replace(build / dataset_id, final)
+    return final
+
+
 def _build(root: Path, manifest: Manifest, stage_names: list[str], description: str) -> None:
     """Assemble the committed episodes into the Minari dataset, videos and eval_only parts."""
     import minari
@@ -194,10 +203,7 @@ def _build(root: Path, manifest: Manifest, stage_names: list[str], description: 
                 dataset.storage.update_episodes([buffer(i) for i in chunk])
     finally:
         env.close()
-    final = root / manifest.dataset_id
-    shutil.rmtree(final, ignore_errors=True)
-    final.parent.mkdir(parents=True, exist_ok=True)
-    os.replace(build / manifest.dataset_id, final)
+    install_dataset(root, build, manifest.dataset_id)
     for sub in (VIDEOS, EVAL_ONLY):
         (root / sub).mkdir(exist_ok=True)
     for i in range(manifest.episodes):

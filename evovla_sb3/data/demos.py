@@ -197,6 +197,12 @@ def iter_demos(root: str | Path) -> Iterator[Demo]:
     import minari  # heavy import, only when demos are read
 
     manifest = read_manifest(root)
+    if manifest.kind != "task":
+        raise DemosError(
+            f"{root} holds demonstrations of the gym env {manifest.task!r} (`demos collect "
+            "--env`), not of a built-in task; this command reads a task's folder (an env's "
+            "reads with evovla_sb3.data.env_demos.load_env_demos)"
+        )
     dataset = minari.MinariDataset(dataset_path(root, manifest) / "data")
     seeds = [m.get("seed") for m in dataset.storage.get_episode_metadata(dataset.episode_indices)]
     for episode, seed in zip(dataset.iterate_episodes(), seeds, strict=True):

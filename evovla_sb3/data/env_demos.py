@@ -11,12 +11,11 @@ reward side reads:
   object, ``(T + 1, 7)`` (stage discovery);
 * ``infos/is_success`` and, if the adapter declares one, ``infos/gripper`` (m).
 
-A ground-truth stage key, if declared, goes to ``eval_only/episode_XXXX.npz`` like a task's
-ground truth (evaluation only; nothing that trains reads it). The folder::
+Ground-truth stages are not recorded (the Hallucination Rate reads them from the live env's
+``info`` during evaluation). The folder::
 
     DIR/manifest.json              kind "env", the env id, episodes, seed, policy, frame size
     DIR/evovla/<env>/<policy>-v0/  the Minari dataset
-    DIR/eval_only/                 ground-truth stages (only if the adapter declares them)
 
 Episode ``i`` resets with seed ``seed + i`` and draws the policy's noise from
 ``default_rng([seed + i, 7919])``: the same request gives the same demonstrations. The dataset is
@@ -33,8 +32,6 @@ Example::
 
 from __future__ import annotations
 
-import json
-import os
 import re
 import shutil
 import warnings
@@ -47,7 +44,7 @@ import numpy as np
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from evovla_sb3.data.demos import EVAL_ONLY, DemosError, Manifest, dataset_path, read_manifest
+from evovla_sb3.data.demos import DemosError, Manifest, dataset_path, read_manifest
 from evovla_sb3.fileio import file_lock
 from evovla_sb3.wrappers.providers import POSES_KEY
 
@@ -101,7 +98,7 @@ def _frame(images, obs, info, size: int, views: int) -> np.ndarray:
 
 
 def _rollout(env, adapter, policy, seed: int, size: int, env_id: str) -> dict[str, Any]:
-    """One episode as arrays: observations, actions, rewards, flags, frames, poses, truth."""
+    """One episode as arrays: observations, actions, rewards, flags, frames, poses."""
     from evovla_sb3.integrations.adapter import check_poses
 
     images = adapter.image_provider()
@@ -112,7 +109,7 @@ def _rollout(env, adapter, policy, seed: int, size: int, env_id: str) -> dict[st
     out: dict[str, list] = {k: [] for k in ("actions", "rewards", "terminations", "truncations")}
     observations, frames, success = [obs], [], []
     poses: dict[str, list] = {k: [] for k in names}
-    gripper, stages = [], []
+    gripper = []
 
     def record(obs, info) -> None:
         frames.append(_frame(images, obs, info, size, adapter.num_views))
@@ -121,8 +118,6 @@ def _rollout(env, adapter, policy, seed: int, size: int, env_id: str) -> dict[st
         success.append(bool(info.get(adapter.success_key, False)))
         if adapter.gripper_key is not None:
             gripper.append(float(info[adapter.gripper_key]))
-        if adapter.stage_key is not None:
-            stages.append(int(info[adapter.stage_key]))
 
     record(obs, info)
     while True:
@@ -142,7 +137,6 @@ def _rollout(env, adapter, policy, seed: int, size: int, env_id: str) -> dict[st
         "is_success": np.asarray(success),
         **({"gripper": np.asarray(gripper)} if gripper else {}),
     }
-    episode["stage_gt"] = np.asarray(stages, np.int64) if stages else None
     return episode
 
 
@@ -247,7 +241,7 @@ def _build(root: Path, manifest: Manifest, data: list[dict], env_id: str, adapte
     import minari
     from minari.data_collector import EpisodeBuffer
 
-    from evovla_sb3.data.collect import _minari_root
+    from evovla_sb3.data.collect import _minari_root, install_dataset
     from evovla_sb3.integrations.adapter import make_adapted_env
 
     buffers = [
@@ -279,15 +273,7 @@ def _build(root: Path, manifest: Manifest, data: list[dict], env_id: str, adapte
             )
     finally:
         env.close()
-    final = root / manifest.dataset_id
-    shutil.rmtree(final, ignore_errors=True)
-    final.parent.mkdir(parents=True, exist_ok=True)
-    os.replace(build / manifest.dataset_id, final)
-    if adapter.stage_key is not None:
-        (root / EVAL_ONLY).mkdir(exist_ok=True)
-        for i, ep in enumerate(data):
-            np.savez_compressed(root / EVAL_ONLY / f"episode_{i:04d}.npz", stage_gt=ep["stage_gt"])
-        (root / EVAL_ONLY / "stages.json").write_text(json.dumps([], indent=1) + "\n")
+    install_dataset(root, build, manifest.dataset_id)
     Manifest(**{**manifest.request(), "complete": True}).write(root)
     shutil.rmtree(build, ignore_errors=True)
 

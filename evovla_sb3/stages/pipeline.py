@@ -31,6 +31,12 @@ SHIPPED_SEED = 0
 
 def _checked_demos(task: str, demos_dir: str | Path) -> list[Demo]:
     manifest = read_manifest(demos_dir)
+    if manifest.kind != "task":
+        raise DemosError(
+            f"{demos_dir} holds demonstrations of the gym env {manifest.task!r}, not of the "
+            f"task {task!r}: `stages discover` and `calibrate` take such a folder without "
+            "--task; `stages recall` needs ground-truth stages, which an env's folder lacks"
+        )
     if manifest.task != task:
         raise DemosError(
             f"{demos_dir} holds demonstrations of {manifest.task!r}, not {task!r}; pass "
