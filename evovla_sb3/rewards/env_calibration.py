@@ -19,6 +19,7 @@ Example::
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Sequence
 from dataclasses import replace
@@ -34,7 +35,14 @@ from evovla_sb3.rewards.calibration import (
 )
 from evovla_sb3.stages.pose_events import segment_env
 
-__all__ = ["calibrate_env", "env_demo_frames", "env_discovered_ends"]
+__all__ = ["MIN_OPTIMIZER_STEPS", "calibrate_env", "env_demo_frames", "env_discovered_ends"]
+
+#: fewest optimizer steps of a calibration: ``epochs`` is raised to reach them. Measured on 20
+#: Pusher demonstrations (1,400 training frames, 11 steps per epoch): the default 12 epochs
+#: (132 steps) left the evaluator constant (``u = (0.40, 0.83, 0.04)`` on every frame, loss
+#: 1.03); 60 epochs (660 steps) separated the stages (loss 0.28, held-out ``own_above`` 0.68,
+#: ``none_above`` 0.04). The tasks' folders have ~10x the frames, so 12 epochs reach it there.
+MIN_OPTIMIZER_STEPS = 600
 
 
 def env_discovered_ends(dictionary, demos: Sequence) -> list[list[int] | None]:
@@ -80,7 +88,8 @@ def calibrate_env(
         dictionary: the stage dictionary (from :func:`~evovla_sb3.stages.pose_events.
             discover_env`, or one with ``boundaries`` for these demonstrations).
         config: hyper-parameters (``model.num_views`` is set from the frames; near-miss
-            settings are ignored).
+            settings are ignored; ``epochs`` is raised to :data:`MIN_OPTIMIZER_STEPS` steps,
+            the report's ``config.epochs`` says how many ran).
         progress: optional ``rich.progress.Progress``.
 
     Returns the evaluator (task name = the dictionary's) and its report.
@@ -101,6 +110,10 @@ def calibrate_env(
             "from these demonstrations (`evovla stages discover --env ...`)"
         )
     timing = {"demo_frames": round(time.perf_counter() - start, 1)}
+    steps_per_epoch = math.ceil(len(frames) * (1 - config.holdout) / config.batch_size)
+    config = replace(
+        config, epochs=max(config.epochs, math.ceil(MIN_OPTIMIZER_STEPS / max(steps_per_epoch, 1)))
+    )
     near_miss = FrameSet.empty(config.model.image_size, views)
     evaluator, report = fit_evaluator(
         dictionary.task_name, dictionary, frames, near_miss, config, progress, timing, start
