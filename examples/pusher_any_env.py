@@ -38,7 +38,7 @@ import numpy as np
 from evovla_sb3.data.env_demos import collect_env_demos, load_env_demos
 from evovla_sb3.integrations.sparse_pusher import SPARSE_PUSHER_ADAPTER, SPARSE_PUSHER_ID
 from evovla_sb3.rewards.calibration import CalibrationConfig
-from evovla_sb3.rewards.env_calibration import calibrate_env
+from evovla_sb3.rewards.env_calibration import MIN_OPTIMIZER_STEPS, calibrate_env
 from evovla_sb3.stages.dictionary import load_dictionary
 from evovla_sb3.stages.pose_events import discover_env
 from evovla_sb3.stages.qc import check_dictionary
@@ -47,7 +47,7 @@ from evovla_sb3.training.env_training import EnvTrainConfig, plot_learning_curve
 METHODS = ("shaped", "unshaped")
 
 
-def prepare(work: Path, episodes: int, epochs: int) -> tuple[Path, Path]:
+def prepare(work: Path, episodes: int, epochs: int, min_steps: int) -> tuple[Path, Path]:
     """Demonstrations, dictionary and evaluator in ``work`` (each kept once made)."""
     demos_dir, dict_path, eval_path = work / "demos", work / "pusher.json", work / "pusher.pt"
     collect_env_demos(SPARSE_PUSHER_ID, episodes, demos_dir, seed=0, image_size=64)
@@ -60,7 +60,7 @@ def prepare(work: Path, episodes: int, epochs: int) -> tuple[Path, Path]:
         dictionary.save(dict_path)
     if not eval_path.is_file():
         evaluator, report = calibrate_env(
-            demos, load_dictionary(dict_path), CalibrationConfig(epochs=epochs)
+            demos, load_dictionary(dict_path), CalibrationConfig(epochs=epochs), min_steps=min_steps
         )
         evaluator.save(eval_path)
         print(f"evaluator held out: {json.dumps(report['heldout'])}")
@@ -120,11 +120,14 @@ def main(argv=None) -> int:
     parser.add_argument("--eval-every", type=int, default=5_000)
     parser.add_argument("--eval-episodes", type=int, default=20)
     parser.add_argument("--epochs", type=int, default=12, help="calibration epochs")
+    parser.add_argument(
+        "--min-steps", type=int, default=MIN_OPTIMIZER_STEPS, help="calibration's fewest steps"
+    )
     parser.add_argument("--n-steps", type=int, default=512, help="PPO steps per env per rollout")
     args = parser.parse_args(argv)
     args.work.mkdir(parents=True, exist_ok=True)
     args.results.mkdir(parents=True, exist_ok=True)
-    dict_path, eval_path = prepare(args.work, args.episodes, args.epochs)
+    dict_path, eval_path = prepare(args.work, args.episodes, args.epochs, args.min_steps)
     for seed in range(args.seeds):
         for method in METHODS:
             trial = args.results / f"{method}_s{seed}"

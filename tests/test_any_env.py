@@ -125,8 +125,13 @@ def test_discovery_calibration_and_shaped_ppo_run_without_a_task_name(pusher_dem
     assert dictionary.num_stages >= 2
     assert not check_dictionary(dictionary)
     assert sum(segment_env(d, dictionary.events) is not None for d in demos) >= 6
-    evaluator, report = calibrate_env(demos, dictionary, CalibrationConfig(epochs=1, seed=0))
+    config = CalibrationConfig(epochs=1, seed=0)
+    evaluator, report = calibrate_env(demos, dictionary, config, min_steps=0)
     assert evaluator.num_views == 1 and report["train_frames"] > 0
+    assert report["config"]["epochs"] == 1
+    steps_per_epoch = math.ceil(report["train_frames"] / config.batch_size)
+    raised = calibrate_env(demos, dictionary, config, min_steps=3 * steps_per_epoch)[1]
+    assert raised["config"]["epochs"] >= 3  # small folders get enough optimizer steps
     assert report["heldout"]["frames"] > 0
     dict_path, eval_path = tmp_path / "pusher.json", tmp_path / "pusher.pt"
     dictionary.save(dict_path)

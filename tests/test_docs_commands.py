@@ -111,6 +111,7 @@ SCALES: dict[tuple[str, ...], dict[str, str]] = {
     ("python", "examples/pusher_any_env.py"): {
         "--episodes": "3", "--steps": "32", "--seeds": "1", "--n-envs": "1",
         "--eval-every": "32", "--eval-episodes": "1", "--epochs": "1", "--n-steps": "32",
+        "--min-steps": "0",
     },
 }  # fmt: skip
 #: what ``evovla train --env`` runs get on top: one env, one 32-step rollout, one episode
@@ -306,7 +307,7 @@ class Inputs:
                 load_env_demos(self.env_demos()),
                 load_dictionary(self.env_dictionary()),
             )
-            calibrate_env(demos, dictionary, CalibrationConfig(epochs=1))[0].save(path)
+            calibrate_env(demos, dictionary, CalibrationConfig(epochs=1), min_steps=0)[0].save(path)
         return path
 
     def tiny_config(self) -> Path:

@@ -91,7 +91,15 @@ def calibrate_command(
     demos: Annotated[Path, typer.Option(help="Demonstration folder (`evovla demos collect`).")],
     dictionary: Annotated[Path, typer.Option(help="Stage dictionary JSON (with event labels).")],
     out: Annotated[Path, typer.Option(help="Checkpoint file to write (atomically).")],
-    epochs: Annotated[int, typer.Option(min=1, max=1000, help="Training epochs.")] = 12,
+    epochs: Annotated[
+        int | None,
+        typer.Option(
+            min=1,
+            max=1000,
+            help="Training epochs (default 12; for a gym env's folder raised to 600 optimizer "
+            "steps, which small folders need).",
+        ),
+    ] = None,
     seed: Annotated[int, typer.Option(min=0, help="Seeds split, init, batches, near misses.")] = 0,
     hard_negatives: Annotated[
         bool,
@@ -131,7 +139,7 @@ def calibrate_command(
             raise CalibrateInputError(f"{demos} holds the task {name!r}: pass --task {name}")
     except (DemosError, StageDictionaryError, CalibrateInputError) as err:
         raise _fail(console, err) from err
-    config = CalibrationConfig(epochs=epochs, seed=seed, hard_negatives=hard_negatives)
+    config = CalibrationConfig(epochs=epochs or 12, seed=seed, hard_negatives=hard_negatives)
     columns = (
         TextColumn("{task.description}"),
         BarColumn(),
@@ -148,10 +156,11 @@ def calibrate_command(
             loaded = load_demos(demos)
     with Progress(*columns, console=console) as progress:
         if manifest.kind == "env":
-            from evovla_sb3.rewards.env_calibration import calibrate_env
+            from evovla_sb3.rewards.env_calibration import MIN_OPTIMIZER_STEPS, calibrate_env
 
             try:
-                evaluator, report = calibrate_env(loaded, stage_dict, config, progress)
+                floor = MIN_OPTIMIZER_STEPS if epochs is None else 0  # given epochs are kept
+                evaluator, report = calibrate_env(loaded, stage_dict, config, progress, floor)
             except ValueError as err:
                 raise _fail(console, err) from err
         else:
@@ -176,7 +185,7 @@ def calibrate_command(
             "demos": report["demos"],
             "heldout_demos": report["heldout_demos"],
             "hard_negatives": hard_negatives,
-            "epochs": epochs,
+            "epochs": report["config"]["epochs"],
             "seed": seed,
             "seconds": report["seconds"],
             **report["heldout"],

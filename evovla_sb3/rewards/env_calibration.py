@@ -80,6 +80,7 @@ def calibrate_env(
     dictionary,
     config: CalibrationConfig | None = None,
     progress=None,
+    min_steps: int = MIN_OPTIMIZER_STEPS,
 ):
     """Train a compact evaluator for ``dictionary`` on an env's demonstrations.
 
@@ -88,8 +89,10 @@ def calibrate_env(
         dictionary: the stage dictionary (from :func:`~evovla_sb3.stages.pose_events.
             discover_env`, or one with ``boundaries`` for these demonstrations).
         config: hyper-parameters (``model.num_views`` is set from the frames; near-miss
-            settings are ignored; ``epochs`` is raised to :data:`MIN_OPTIMIZER_STEPS` steps,
-            the report's ``config.epochs`` says how many ran).
+            settings are ignored).
+        min_steps: ``config.epochs`` is raised until training takes this many optimizer
+            steps (default :data:`MIN_OPTIMIZER_STEPS`; 0 keeps the epochs as given); the
+            report's ``config.epochs`` says how many ran.
         progress: optional ``rich.progress.Progress``.
 
     Returns the evaluator (task name = the dictionary's) and its report.
@@ -112,7 +115,7 @@ def calibrate_env(
     timing = {"demo_frames": round(time.perf_counter() - start, 1)}
     steps_per_epoch = math.ceil(len(frames) * (1 - config.holdout) / config.batch_size)
     config = replace(
-        config, epochs=max(config.epochs, math.ceil(MIN_OPTIMIZER_STEPS / max(steps_per_epoch, 1)))
+        config, epochs=max(config.epochs, math.ceil(min_steps / max(steps_per_epoch, 1)))
     )
     near_miss = FrameSet.empty(config.model.image_size, views)
     evaluator, report = fit_evaluator(
