@@ -11,14 +11,16 @@ import numpy as np
 import pytest
 
 from evovla_sb3.errors import InvalidConfigError
+from evovla_sb3.integrations.pusher_expert import (
+    PusherExpert,
+    make_pusher_expert,
+    scripted_pusher_policy,
+)
 from evovla_sb3.integrations.pusher_task import (
     PUSHER_MAX_EPISODE_STEPS,
     PUSHER_SUCCESS_RADIUS,
-    PusherExpert,
     PusherSuccess,
-    make_pusher_expert,
     make_sparse_pusher,
-    scripted_pusher_policy,
 )
 
 #: seeds the expert solves quickly (measured: 57, 61, 67, 75, 76 steps)

@@ -39,7 +39,7 @@ def _pose_provider():
 
 
 def _expert(env, rng):
-    from evovla_sb3.integrations.pusher_task import make_pusher_expert
+    from evovla_sb3.integrations.pusher_expert import make_pusher_expert
 
     return make_pusher_expert(env, rng)
 
