@@ -84,3 +84,95 @@ def make():
     yield _make
     for env in made:
         env.close()
+
+
+# ------------------------------------------------------------------------------ bundles
+class WritesFile:
+    """A pickle that creates ``path`` when it is loaded (stands for any code a pickle runs)."""
+
+    def __init__(self, path) -> None:
+        self.path = str(path)
+
+    def __reduce__(self):
+        return (open, (self.path, "w"))
+
+
+def tamper(bundle, name: str, blob: bytes, manifest: bool = True) -> None:
+    """Replace ``bundle/name`` with ``blob``; ``manifest``: also rewrite its SHA-256 in
+    bundle.json, as a sender who rewrites the manifest would."""
+    import hashlib
+    import json
+    from pathlib import Path
+
+    bundle = Path(bundle)
+    (bundle / name).write_bytes(blob)
+    if manifest:
+        meta = json.loads((bundle / "bundle.json").read_text())
+        meta["sha256"][name] = hashlib.sha256(blob).hexdigest()
+        (bundle / "bundle.json").write_text(json.dumps(meta))
+
+
+def malicious_copy(bundle, dest, target: str, marker):
+    """A copy of ``bundle`` at ``dest`` whose ``target`` (``rng.pt``, ``shaping_state.pt`` or
+    ``model.zip``: its data) holds a pickle that creates ``marker`` when loaded; the manifest
+    is rewritten to match. Returns ``dest``."""
+    import base64
+    import io
+    import json
+    import shutil
+    import zipfile
+
+    import cloudpickle
+    import torch
+
+    shutil.copytree(bundle, dest)
+    if target == "model.zip":
+        with zipfile.ZipFile(dest / target) as archive:
+            entries = {n: archive.read(n) for n in archive.namelist()}
+        data = json.loads(entries["data"])
+        data["observation_space"] = {
+            ":type:": "<class 'gymnasium.spaces.dict.Dict'>",
+            ":serialized:": base64.b64encode(cloudpickle.dumps(WritesFile(marker))).decode(),
+        }
+        entries["data"] = json.dumps(data).encode()
+        buf = io.BytesIO()
+        with zipfile.ZipFile(buf, "w") as archive:
+            for n, b in entries.items():
+                archive.writestr(n, b)
+        blob = buf.getvalue()
+    else:
+        buf = io.BytesIO()
+        state = torch.load(dest / target, weights_only=True)
+        torch.save({**state, "extra": WritesFile(marker)}, buf)
+        blob = buf.getvalue()
+    tamper(dest, target, blob)
+    return dest
+
+
+def legacy_copy(bundle, dest):
+    """``bundle`` rewritten at ``dest`` as bundles were before safe bundles
+    (evovla-bundle-v1): a pickling SB3 zip, numpy RNG and tracker states, no manifest."""
+    import json
+    import shutil
+
+    import torch
+
+    from evovla_sb3.training.bundle import load_bundle
+
+    shutil.copytree(bundle, dest)
+    safe = load_bundle(dest)
+    safe.load_model().save(dest / "model.zip")  # SB3's own format: pickled attributes
+    torch.save(safe.shaping_state(), dest / "shaping_state.pt")  # the tracker's numpy arrays
+    rng = safe.rng_state()
+    name, key, pos, has_gauss, gauss = rng["numpy"]
+    version, internal, gauss_next = rng["python"]
+    legacy_rng = {
+        "torch": rng["torch"],
+        "numpy": (name, np.asarray(key, np.uint32), pos, has_gauss, gauss),
+        "python": (version, tuple(internal), gauss_next),
+    }
+    torch.save(legacy_rng, dest / "rng.pt")
+    meta = json.loads((dest / "bundle.json").read_text())
+    meta = {k: v for k, v in meta.items() if k not in ("sha256", "model_objects")}
+    (dest / "bundle.json").write_text(json.dumps({**meta, "format": "evovla-bundle-v1"}))
+    return dest

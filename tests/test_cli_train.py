@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch as th
-from conftest import TINY_TRAIN
+from conftest import TINY_TRAIN, legacy_copy, malicious_copy
 from typer.testing import CliRunner
 
 from evovla_sb3.cli import app
@@ -141,6 +141,64 @@ def test_eval_bundle_of_another_task_exits_2(tiny_run):
     assert result.exit_code == 2
     assert "checkpoint for task 'stack', not 'jujube_cup'" in result.stderr
     assert result.stdout.strip() == ""
+
+
+@pytest.mark.parametrize("target", ["rng.pt", "shaping_state.pt", "model.zip"])
+def test_eval_refuses_a_bundle_that_needs_unpickling_and_runs_nothing(tiny_run, tmp_path, target):
+    _, _, out, _ = tiny_run
+    marker = tmp_path / "written_by_the_pickle"
+    bad = malicious_copy(out / "final", tmp_path / "bad", target, marker)
+    result = runner.invoke(app, ["eval", "--policy", str(bad), "--task", "stack", "--json"])
+    assert result.exit_code == 2, result.output
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and str(bad / target) in lines[0]
+    assert "--trust-pickle" in lines[0] and "evovla bundle upgrade" in lines[0]
+    assert result.stdout.strip() == "" and not marker.exists()
+
+
+def test_old_bundles_eval_with_trust_pickle_and_bundle_upgrade_converts_them(tiny_run, tmp_path):
+    _, _, out, _ = tiny_run
+    old = legacy_copy(out / "final", tmp_path / "old")
+    args = ["eval", "--task", "stack", "--episodes", "1", "--seed", "4", "--json", "--policy"]
+    result = runner.invoke(app, [*args, str(old)])
+    assert result.exit_code == 2 and "written before safe bundles" in result.stderr
+    assert f"evovla bundle upgrade {old}" in result.stderr
+    result = runner.invoke(app, [*args, str(old), "--trust-pickle"])
+    assert result.exit_code == 0, result.output
+    assert "warning: --trust-pickle" in result.stderr
+    trusted = _json_line(result)
+    new = tmp_path / "new"
+    result = runner.invoke(app, ["bundle", "upgrade", str(old), "--out", str(new), "--json"])
+    assert result.exit_code == 0, result.output
+    assert "you trust this bundle by running this command" in result.stderr
+    assert _json_line(result)["bundles"] == [
+        {"bundle": str(new), "upgraded": True, "from": str(old)}
+    ]
+    result = runner.invoke(app, [*args, str(new)])
+    assert result.exit_code == 0, result.output
+    assert "warning" not in result.stderr
+    got = _json_line(result)
+    assert got["episode_returns"] == trusted["episode_returns"]
+    assert got["episode_lengths"] == trusted["episode_lengths"]
+    result = runner.invoke(app, ["bundle", "upgrade", str(new)])
+    assert result.exit_code == 0 and "already a safe bundle" in result.stderr
+
+
+def test_resume_of_a_run_with_old_bundles_after_bundle_upgrade(tiny_run, tmp_path):
+    tmp, cache, out, report = tiny_run
+    run = tmp_path / "run"
+    latest = latest_bundle(out / "checkpoints")
+    legacy_copy(latest, run / "checkpoints" / latest.name)
+    args = ["train", "--config", str(_config(tmp, "tiny")), "--out", str(run), "--cache"]
+    args += [str(cache), "--resume", "--json"]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 2 and "evovla bundle upgrade" in result.stderr, result.output
+    result = runner.invoke(app, ["bundle", "upgrade", str(run)])  # a run folder: its bundles
+    assert result.exit_code == 0, result.output
+    assert not load_bundle(run / "checkpoints" / latest.name).unpickled
+    result = runner.invoke(app, args)
+    assert result.exit_code == 0, result.output
+    assert _json_line(result)["steps"] == report["steps"]
 
 
 @pytest.mark.parametrize(

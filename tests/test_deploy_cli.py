@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 
 import pytest
-from conftest import TINY_TRAIN
+from conftest import TINY_TRAIN, malicious_copy
 from typer.testing import CliRunner
 
 from evovla_sb3.cli import app
@@ -122,6 +122,21 @@ def test_bad_input_exits_2(tiny_bundle, extra, message):
     result = runner.invoke(app, args)
     assert result.exit_code == 2, result.output
     assert message in result.output
+
+
+@pytest.mark.parametrize("target", ["rng.pt", "shaping_state.pt", "model.zip"])
+def test_a_bundle_that_needs_unpickling_is_refused_and_runs_nothing(tiny_bundle, tmp_path, target):
+    _, _, bundle = tiny_bundle
+    marker = tmp_path / "written_by_the_pickle"
+    bad = malicious_copy(bundle, tmp_path / "bad", target, marker)
+    for extra in ([], ["--finetune-steps", "8", "--out", str(tmp_path / "ft")]):
+        args = ["deploy", "--checkpoint", str(bad), "--task", "stack", "--episodes", "1"]
+        result = runner.invoke(app, [*args, *extra])
+        assert result.exit_code == 2, result.output
+        lines = result.stderr.strip().splitlines()
+        assert len(lines) == 1 and str(bad / target) in lines[0], result.stderr
+        assert "--trust-pickle" in lines[0] and "evovla bundle upgrade" in lines[0]
+        assert not marker.exists() and not (tmp_path / "ft").exists()
 
 
 def test_not_a_bundle_and_an_occupied_out_exit_2(tiny_bundle, tmp_path):

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch as th
+from conftest import legacy_copy, malicious_copy, tamper
 
 from evovla_sb3.algos import DualValuePPO
 from evovla_sb3.data.stats import load_task_stats
@@ -17,12 +18,17 @@ from evovla_sb3.rewards.compact import load_default_evaluator
 from evovla_sb3.stages.pipeline import load_shipped_dictionary
 from evovla_sb3.training.bundle import (
     BundleError,
+    CorruptBundleError,
+    UnsafeBundleError,
+    UnsafeBundleWarning,
     check_compatible,
     latest_bundle,
     load_bundle,
     prune_bundles,
+    restore_rng,
     restore_shaping,
     save_bundle,
+    upgrade_bundle,
 )
 from evovla_sb3.training.config import ConfigError, TrainConfig, config_from_dict, load_config
 from evovla_sb3.training.envs import make_venv, shaping_config_for, shaping_of
@@ -263,6 +269,126 @@ def test_latest_bundle_skips_incomplete_folders_and_prune_keeps_the_newest(train
         "step_00000064",
         "step_00000096",
     ]
+
+
+@pytest.fixture
+def no_unpickling(monkeypatch):
+    """Every way to unpickle an object raises; torch.load only with weights_only=True."""
+    import pickle
+
+    import cloudpickle
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("unpickled an object")
+
+    for module, name in ((pickle, "loads"), (pickle, "load"), (pickle, "Unpickler"),
+                         (cloudpickle, "loads"), (cloudpickle, "load")):  # fmt: skip
+        monkeypatch.setattr(module, name, refuse)
+    real_load = th.load
+
+    def weights_only_load(*args, weights_only=None, **kwargs):
+        if weights_only is not True:
+            raise AssertionError("torch.load without weights_only=True")
+        return real_load(*args, weights_only=True, **kwargs)
+
+    monkeypatch.setattr(th, "load", weights_only_load)
+
+
+def test_new_bundles_hold_no_pickle_and_load_and_evaluate_without_unpickling(
+    trained, no_unpickling
+):
+    import zipfile
+
+    from evovla_sb3.evaluation.checkpoint import evaluate_bundle
+
+    cfg, model, venv, folder = trained
+    with zipfile.ZipFile(folder / "model.zip") as archive:
+        data = json.loads(archive.read("data"))
+    assert not [k for k, v in data.items() if isinstance(v, dict) and ":serialized:" in v]
+    bundle = load_bundle(folder)
+    loaded = bundle.load_model(env=venv)
+    assert loaded.observation_space == model.observation_space
+    assert loaded.action_space == model.action_space
+    assert loaded.lr_schedule(0.3) == model.lr_schedule(0.3)
+    assert loaded.clip_range(0.3) == model.clip_range(0.3)
+    assert type(loaded.policy) is type(model.policy)
+    assert type(loaded.rollout_buffer) is type(model.rollout_buffer)
+    obs = venv.reset()
+    np.testing.assert_array_equal(
+        model.predict(obs, deterministic=True)[0], loaded.predict(obs, deterministic=True)[0]
+    )
+    state = bundle.rng_state()
+    torch_before = th.get_rng_state()
+    restore_rng(state)
+    assert th.equal(th.get_rng_state(), state["torch"])
+    th.set_rng_state(torch_before)
+    assert bundle.shaping_state()["tracker"]["kappa"].dtype.kind == "i"
+    out, _ = evaluate_bundle(folder, "stack", 1, 7)
+    assert out["episodes"] == 1 and out["step"] == 32
+
+
+@pytest.mark.parametrize("target", ["rng.pt", "shaping_state.pt", "model.zip"])
+def test_a_file_that_needs_unpickling_is_refused_and_runs_nothing(trained, tmp_path, target):
+    marker = tmp_path / "written_by_the_pickle"
+    bad = malicious_copy(trained[3], tmp_path / "bad", target, marker)
+    with pytest.raises(UnsafeBundleError) as err:
+        load_bundle(bad)
+    message = str(err.value)
+    assert str(bad / target) in message and "\n" not in message
+    assert "--trust-pickle" in message and "evovla bundle upgrade" in message
+    assert not marker.exists()
+
+
+@pytest.mark.parametrize(
+    ("target", "damage"),
+    [("model.zip", "truncate"), ("evaluator.pt", "flip"), ("shaping_state.pt", "flip")],
+)
+def test_a_truncated_or_corrupted_file_is_refused_before_anything_loads(
+    trained, tmp_path, monkeypatch, target, damage
+):
+    import shutil
+
+    folder = shutil.copytree(trained[3], tmp_path / "copy")
+    blob = bytearray((folder / target).read_bytes())
+    if damage == "truncate":
+        blob = blob[: len(blob) // 2]
+    else:
+        blob[len(blob) // 2] ^= 0x01
+    tamper(folder, target, bytes(blob), manifest=False)
+
+    def no_load(*args, **kwargs):
+        raise AssertionError("loaded a file before checking the manifest")
+
+    monkeypatch.setattr(th, "load", no_load)
+    with pytest.raises(CorruptBundleError, match="SHA-256") as err:
+        load_bundle(folder)
+    assert str(folder / target) in str(err.value)
+
+
+def test_old_bundles_need_trust_and_upgrade_to_safe_ones(trained, tmp_path):
+    cfg, model, venv, folder = trained
+    old = legacy_copy(folder, tmp_path / "old")
+    with pytest.raises(UnsafeBundleError, match="written before safe bundles") as err:
+        load_bundle(old)
+    assert f"evovla bundle upgrade {old}" in str(err.value)
+    obs = venv.reset()
+    expected = model.predict(obs, deterministic=True)[0]
+    with pytest.warns(UnsafeBundleWarning, match="unpickling"):
+        trusted = load_bundle(old, trust_pickle=True)
+    np.testing.assert_array_equal(
+        trusted.load_model().predict(obs, deterministic=True)[0], expected
+    )
+    new = upgrade_bundle(old, tmp_path / "new")
+    upgraded = load_bundle(new)  # no trust needed, nothing unpickled
+    assert upgraded.meta["upgraded_from"] == "evovla-bundle-v1" and not upgraded.unpickled
+    np.testing.assert_array_equal(
+        upgraded.load_model().predict(obs, deterministic=True)[0], expected
+    )
+    assert th.equal(upgraded.rng_state()["torch"], trusted.rng_state()["torch"])
+    assert upgraded.rng_state()["numpy"][1] == [int(k) for k in trusted.rng_state()["numpy"][1]]
+    for key, value in trusted.shaping_state()["tracker"].items():
+        np.testing.assert_array_equal(upgraded.shaping_state()["tracker"][key], value)
+    assert upgraded.step == trusted.step and upgraded.config == trusted.config
 
 
 def test_trainconfig_defaults_are_the_documented_main_job():

@@ -5,7 +5,7 @@ from __future__ import annotations
 import typer
 
 from evovla_sb3 import __version__
-from evovla_sb3.cli import calibrate, compare, demos, deploy, evaluate, stages, train
+from evovla_sb3.cli import bundle, calibrate, compare, demos, deploy, evaluate, stages, train
 
 app = typer.Typer(
     name="evovla",
@@ -21,6 +21,7 @@ app.command("calibrate")(calibrate.calibrate_command)
 app.command("train")(train.train_command)
 app.command("deploy")(deploy.deploy_command)
 app.command("compare")(compare.compare_command)
+app.add_typer(bundle.app, name="bundle")
 
 
 def _version(value: bool) -> None:

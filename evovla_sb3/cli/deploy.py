@@ -12,6 +12,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from evovla_sb3.cli.bundle import TRUST_PICKLE_HELP, trust_warnings
 from evovla_sb3.envs import TASKS
 from evovla_sb3.errors import EvoVLAError
 
@@ -86,13 +87,15 @@ def deploy_command(
     json_out: Annotated[
         bool, typer.Option("--json", help="Print one JSON line with the report last.")
     ] = False,
+    trust_pickle: Annotated[bool, typer.Option("--trust-pickle", help=TRUST_PICKLE_HELP)] = False,
 ) -> None:
     """Deploy a checkpoint to a robot: SR, HR, stops and interventions, optional videos.
 
     Every action goes through the safety monitor (workspace box, step and joint-speed limits,
     gripper force, stale observations, lost tags, operator stop). With --finetune-steps N it
     runs the unseen-task protocol and reports SR before and after. Exit 0 when done, 2 on bad
-    input (not a bundle, unknown robot, an --out that holds a run), checked before any work.
+    input (not a bundle, unknown robot, an --out that holds a run, a bundle whose files fail
+    their SHA-256 or would need unpickling without --trust-pickle), checked before any work.
     """
     from evovla_sb3.deploy.safety import SafetyLimits
     from evovla_sb3.deploy.session import (
@@ -102,46 +105,53 @@ def deploy_command(
         finetune_on_robot,
         robot_class,
     )
-    from evovla_sb3.training.bundle import load_bundle
+    from evovla_sb3.training.bundle import BundleError, load_bundle
     from evovla_sb3.training.config import load_config
     from evovla_sb3.training.pipeline import validate_run
 
     console = Console(stderr=True)
-    try:
-        limits = SafetyLimits.load(safety) if safety is not None else SafetyLimits()
-        settings = DeploySettings(
-            robot=robot,
-            episodes=episodes,
-            seed=seed,
-            record=record,
-            tags=tags,
-            occlude_tags_at=occlude_tags_at,
-            limits=limits,
-        )
-        bundle = load_bundle(checkpoint)
-        robot_class(robot)
-        cfg = None
-        if finetune_steps > 0:
-            base = load_config(config) if config is not None else None
-            cfg = finetune_config(bundle, task.value, finetune_steps, episodes, base, demos, robot)
-            validate_run(cfg, out, resume=False)
-    except EvoVLAError as err:
-        console.print(f"error: {err}", markup=False, highlight=False, soft_wrap=True)
-        raise typer.Exit(2) from err
-    try:
-        if finetune_steps > 0:
-            result = finetune_on_robot(
-                checkpoint, task.value, finetune_steps, out, settings, cfg, cache, console
+    with trust_warnings(console):  # --trust-pickle's warning: one line
+        try:
+            limits = SafetyLimits.load(safety) if safety is not None else SafetyLimits()
+            settings = DeploySettings(
+                robot=robot,
+                episodes=episodes,
+                seed=seed,
+                record=record,
+                tags=tags,
+                occlude_tags_at=occlude_tags_at,
+                limits=limits,
+                trust_pickle=trust_pickle,
             )
-            rows = _rows("before", result["before"]) + _rows("after", result["after"])
-            rows.append(("fine-tuning wall time", f"{result['training']['wall_s']:.0f} s"))
-        else:
-            result = deploy_checkpoint(checkpoint, task.value, settings, console)
-            rows = _rows("deploy", result)
-            rows.append(("videos", str(len(result["videos"]))))
-    except EvoVLAError as err:
-        console.print(f"error: {err}", markup=False, highlight=False, soft_wrap=True)
-        raise typer.Exit(1) from err
-    console.print(_table(f"evovla deploy: {task.value} on {robot}", rows))
-    if json_out:
-        typer.echo(json.dumps(result, default=str))
+            bundle = load_bundle(checkpoint, trust_pickle)
+            robot_class(robot)
+            cfg = None
+            if finetune_steps > 0:
+                base = load_config(config) if config is not None else None
+                cfg = finetune_config(
+                    bundle, task.value, finetune_steps, episodes, base, demos, robot
+                )
+                validate_run(cfg, out, resume=False)
+        except EvoVLAError as err:
+            console.print(f"error: {err}", markup=False, highlight=False, soft_wrap=True)
+            raise typer.Exit(2) from err
+        try:
+            if finetune_steps > 0:
+                result = finetune_on_robot(
+                    checkpoint, task.value, finetune_steps, out, settings, cfg, cache, console
+                )
+                rows = _rows("before", result["before"]) + _rows("after", result["after"])
+                rows.append(("fine-tuning wall time", f"{result['training']['wall_s']:.0f} s"))
+            else:
+                result = deploy_checkpoint(checkpoint, task.value, settings, console)
+                rows = _rows("deploy", result)
+                rows.append(("videos", str(len(result["videos"]))))
+        except BundleError as err:  # a bundle file that changed since it was checked: bad input
+            console.print(f"error: {err}", markup=False, highlight=False, soft_wrap=True)
+            raise typer.Exit(2) from err
+        except EvoVLAError as err:
+            console.print(f"error: {err}", markup=False, highlight=False, soft_wrap=True)
+            raise typer.Exit(1) from err
+        console.print(_table(f"evovla deploy: {task.value} on {robot}", rows))
+        if json_out:
+            typer.echo(json.dumps(result, default=str))

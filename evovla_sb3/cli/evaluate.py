@@ -12,6 +12,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from evovla_sb3.cli.bundle import TRUST_PICKLE_HELP, trust_warnings
 from evovla_sb3.envs import TASKS
 from evovla_sb3.evaluation.policies import POLICIES
 from evovla_sb3.evaluation.runner import EvalSummary, evaluate
@@ -61,13 +62,17 @@ def eval_command(
             "or its first action ('first'); default: the one the bundle was trained with."
         ),
     ] = None,
+    trust_pickle: Annotated[
+        bool, typer.Option("--trust-pickle", help=f"Checkpoint bundles: {TRUST_PICKLE_HELP}")
+    ] = False,
 ) -> None:
     """Roll out POLICY on TASK for EPISODES seeded episodes; print a summary table to stderr.
 
     With a checkpoint bundle as POLICY: rebuilds its env, shaping and normalization and reports
     SR with a 95% interval, the Hallucination Rate (through the IoU stage map), per-stage
     progress and the training run's sample efficiency. Exit 2 on bad input (an unknown policy,
-    a folder that is not a bundle, a bundle of another task).
+    a folder that is not a bundle, a bundle of another task, a bundle whose files fail their
+    SHA-256 or would need unpickling without --trust-pickle).
     """
     console = Console(stderr=True)
     from evovla_sb3.evaluation.executors import EXECUTORS
@@ -78,7 +83,11 @@ def eval_command(
             param_hint="--executor",
         )
     if policy not in POLICIES:
-        _eval_bundle(task.value, Path(policy), episodes, seed, json_out, video, console, executor)
+        with trust_warnings(console):
+            _eval_bundle(
+                task.value, Path(policy), episodes, seed, json_out, video, console, executor,
+                trust_pickle,
+            )  # fmt: skip
         return
     summary = evaluate(task.value, policy, episodes, seed, video_dir=video, console=console)
     console.print(_summary_table(summary))
@@ -115,13 +124,21 @@ def _bundle_table(out: dict) -> Table:
 
 
 def _eval_bundle(
-    task, path: Path, episodes, seed, json_out, video, console: Console, executor: str | None = None
+    task,
+    path: Path,
+    episodes,
+    seed,
+    json_out,
+    video,
+    console: Console,
+    executor: str | None = None,
+    trust_pickle: bool = False,
 ) -> None:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 
     from evovla_sb3.errors import EvoVLAError
     from evovla_sb3.evaluation.checkpoint import evaluate_bundle
-    from evovla_sb3.training.bundle import load_bundle
+    from evovla_sb3.training.bundle import BundleError, load_bundle
 
     def fail(message: str) -> typer.Exit:
         console.print(f"error: {message}", markup=False, highlight=False, soft_wrap=True)
@@ -133,7 +150,7 @@ def _eval_bundle(
             "existing checkpoint bundle folder"
         )
     try:
-        bundle = load_bundle(path)
+        bundle = load_bundle(path, trust_pickle)
         if bundle.task != task:
             raise fail(
                 f"{path} is a checkpoint for task {bundle.task!r}, not {task!r}; pass --task "
@@ -144,15 +161,19 @@ def _eval_bundle(
     columns = (TextColumn(f"[bold]{task}[/] bundle"), BarColumn(), MofNCompleteColumn())
     with Progress(*columns, TextColumn("SR {task.fields[sr]}"), console=console) as progress:
         bar = progress.add_task("episodes", total=episodes, sr="-")
-        out, _ = evaluate_bundle(
-            path,
-            task,
-            episodes,
-            seed,
-            on_episode=lambda r: progress.update(bar, advance=1, sr=f"{r.success_rate:.0%}"),
-            executor=executor,
-            video_dir=video,
-        )
+        try:
+            out, _ = evaluate_bundle(
+                path,
+                task,
+                episodes,
+                seed,
+                on_episode=lambda r: progress.update(bar, advance=1, sr=f"{r.success_rate:.0%}"),
+                executor=executor,
+                video_dir=video,
+                trust_pickle=trust_pickle,
+            )
+        except BundleError as err:  # a file that changed since it was checked
+            raise fail(str(err)) from err
     console.print(_bundle_table(out))
     if out["videos"]:
         console.print(f"videos: {video} ({len(out['videos'])} files)")

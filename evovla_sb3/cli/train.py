@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import warnings
 from enum import Enum
 from pathlib import Path
 from typing import Annotated
@@ -11,6 +12,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from evovla_sb3.cli.bundle import TRUST_PICKLE_HELP, trust_warnings
 from evovla_sb3.envs import TASKS
 from evovla_sb3.errors import EvoVLAError
 from evovla_sb3.training.config import (
@@ -101,6 +103,9 @@ def train_command(
     resume: Annotated[
         bool, typer.Option("--resume", help="Continue from the latest bundle in --out.")
     ] = False,
+    trust_pickle: Annotated[
+        bool, typer.Option("--trust-pickle", help=f"--resume: {TRUST_PICKLE_HELP}")
+    ] = False,
     baseline: Annotated[
         BaselineName | None, typer.Option(help="evovla, bc_ppo or ppo (default: the config's).")
     ] = None,
@@ -168,8 +173,9 @@ def train_command(
 
     With no arguments it runs the embedded main job (TrainConfig defaults: Stack, ~30
     CPU-minutes on 2 cores). Exit 0 when the report is written, 2 on bad input (unknown config key,
-    out-of-range value, a --resume checkpoint of another task or policy shape, a missing
-    demos folder), checked before any work.
+    out-of-range value, a --resume checkpoint of another task or policy shape, or one that
+    would need unpickling without --trust-pickle, a missing demos folder), checked before any
+    work.
     """
     if env is not None:
         from evovla_sb3.cli.train_env import build_env_config, run_env_training
@@ -192,6 +198,7 @@ def train_command(
         return
     if dictionary is not None or evaluator is not None or shaped is not None:
         raise typer.BadParameter("only with --env", param_hint="--dictionary/--evaluator/--shaped")
+    from evovla_sb3.training.bundle import UnsafeBundleWarning
     from evovla_sb3.training.pipeline import run_training, validate_run
     from evovla_sb3.training.tracking import TRACKERS, check_tracker, record_report, tracking
 
@@ -214,14 +221,17 @@ def train_command(
         if print_config:
             typer.echo(json.dumps(cfg.to_dict(), indent=1))
             raise typer.Exit(0)
-        validate_run(cfg, out, resume)  # everything, before any work
+        with trust_warnings(console):
+            validate_run(cfg, out, resume, trust_pickle=trust_pickle)  # all, before any work
         check_tracker(track)  # a missing [track] extra
     except EvoVLAError as err:
         console.print(f"error: {err}", markup=False, highlight=False, soft_wrap=True)
         raise typer.Exit(2) from err
     try:
         with tracking(track, cfg, out) as tracker:
-            report = run_training(cfg, out, cache, resume, console)
+            with warnings.catch_warnings():  # shown once, by validate_run
+                warnings.simplefilter("ignore", UnsafeBundleWarning)
+                report = run_training(cfg, out, cache, resume, console, trust_pickle=trust_pickle)
             record_report(tracker, report)
     except EvoVLAError as err:  # the run itself failed
         console.print(f"error: {err}", markup=False, highlight=False, soft_wrap=True)

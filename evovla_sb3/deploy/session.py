@@ -56,6 +56,8 @@ class DeploySettings:
             (exercises the watchdog), or None.
         limits: the safety limits.
         video_size: recorded frame size, px (16-aligned).
+        trust_pickle: load a checkpoint whose files need unpickling (the user trusts it;
+            ``--trust-pickle``).
     """
 
     robot: str = "sim"
@@ -67,6 +69,7 @@ class DeploySettings:
     occlude_tags_at: int | None = None
     limits: SafetyLimits = field(default_factory=SafetyLimits)
     video_size: tuple[int, int] = (256, 256)
+    trust_pickle: bool = False
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -244,7 +247,7 @@ def deploy_checkpoint(
     from evovla_sb3.training.pipeline import _progress
 
     console = console or Console(stderr=True)
-    bundle = load_bundle(checkpoint)
+    bundle = load_bundle(checkpoint, settings.trust_pickle)
     env_id(task)  # UnknownTaskError names the tasks; any task: the bundle's or an unseen one
     source = _RobotSource(settings, task, bundle.config.image_size, record)
     t0 = time.perf_counter()
@@ -258,6 +261,7 @@ def deploy_checkpoint(
             on_episode=lambda res: progress.update(bar, advance=1),
             source=source.env_source(),
             other_task=True,
+            trust_pickle=settings.trust_pickle,
         )
     out.pop("sample_efficiency", None)
     return {
@@ -296,7 +300,7 @@ def finetune_on_robot(
     if steps < 1:
         raise DeployError(f"finetune steps={steps}: must be >= 1")
     console = console or Console(stderr=True)
-    bundle = load_bundle(checkpoint)
+    bundle = load_bundle(checkpoint, settings.trust_pickle)
     env_id(task)
     theirs = bundle.config
     config = config or finetune_config(bundle, task, steps, settings.episodes, robot=settings.robot)
@@ -306,7 +310,13 @@ def finetune_on_robot(
     source = _RobotSource(settings, task, theirs.image_size, record=False)
     t0 = time.perf_counter()
     report = run_training(
-        config, out, cache, console=console, source=source.env_source(), init_from=checkpoint
+        config,
+        out,
+        cache,
+        console=console,
+        source=source.env_source(),
+        init_from=checkpoint,
+        trust_pickle=settings.trust_pickle,
     )
     training = {
         "wall_s": round(time.perf_counter() - t0, 1),

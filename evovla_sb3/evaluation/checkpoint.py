@@ -244,6 +244,7 @@ def evaluate_bundle(
     other_task: bool = False,
     executor: str | None = None,
     video_dir: str | Path | None = None,
+    trust_pickle: bool = False,
 ) -> tuple[dict, PolicyEval]:
     """Evaluate a checkpoint bundle on ``task``: ``(json dict, PolicyEval)``.
 
@@ -254,15 +255,17 @@ def evaluate_bundle(
     simulator (a robot, one env); ``other_task`` allows a task the bundle was not trained on (the
     unseen-task protocol's "before" figure: the bundle's own dictionary, normalization and HR
     stage map, of its own task). ``video_dir``: MP4s of both cameras per episode there.
+    ``trust_pickle``: load a bundle whose files need unpickling (the user trusts it).
 
     Raises:
-        BundleError: ``path`` is not a bundle.
+        BundleError: ``path`` is not a bundle, or one that needs unpickling (without
+            ``trust_pickle``).
         CheckpointEvalError: the bundle was trained on another task (and not ``other_task``).
     """
     from evovla_sb3.training.bundle import load_bundle, restore_shaping
     from evovla_sb3.training.envs import make_venv, shaping_of
 
-    bundle = load_bundle(path)
+    bundle = load_bundle(path, trust_pickle)
     if bundle.task != task and not other_task:
         raise CheckpointEvalError(
             f"{path} is a checkpoint for task {bundle.task!r}, not {task!r}; pass --task "

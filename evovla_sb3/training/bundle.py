@@ -4,7 +4,9 @@ DESIGN section 10. A bundle is a folder, written atomically (a temporary sibling
 one rename), so a run killed at any moment leaves only complete bundles behind::
 
     step_00004096/
-      bundle.json          format, task, baseline, step, policy spec, file list (written last)
+      bundle.json          format, task, baseline, step, policy spec, the model's spaces,
+                           schedules and classes (model_objects), file list and SHA-256
+                           of every file (written last)
       model.zip            the SB3 model: policy weights, optimizer state, num_timesteps
       train_config.json    the TrainConfig of the run
       shaping_config.json  ShapingConfig.to_dict() (null for the baselines without shaping)
@@ -12,23 +14,38 @@ one rename), so a run killed at any moment leaves only complete bundles behind::
       evaluator.pt         the compact evaluator checkpoint
       normalization.json   the task-aligned action / proprio stats
       shaping_state.pt     tracker, POE (models, optimizer, replay, RNG) and LHM state_dict()s
-      rng.pt               torch / numpy / python RNG states
+      rng.pt               torch (uint8 tensor) / numpy / python (lists) RNG states
       history.json         the training history so far (periodic evals, reward terms, phases)
 
-:func:`load_bundle` validates the format and reads the small files; the model and evaluator
-are loaded on demand. :func:`check_compatible` refuses a bundle of another task, baseline or
-policy shape, naming the mismatch (``--resume`` and ``evovla eval`` exit 2 on it).
+:func:`load_bundle` validates the format, checks every file against the SHA-256 manifest
+(a truncated or corrupted copy is refused before anything loads; it is no signature: a sender
+can rewrite the manifest) and reads the small files; the model and evaluator are loaded on
+demand.
+
+Bundles are untrusted input (DESIGN section 10): nothing in one is unpickled. The ``.pt`` files
+hold tensors, numbers, strings, lists and dicts only (``torch.load(weights_only=True)``); the
+SB3 zip's pickled attributes are rebuilt from ``bundle.json`` (:mod:`.safe_model`). A file that
+would need unpickling, or a bundle of the format before this one, is refused
+(:class:`UnsafeBundleError`) unless the caller passes ``trust_pickle=True`` (``--trust-pickle``;
+it then warns, :class:`UnsafeBundleWarning`); :func:`upgrade_bundle` (``evovla bundle
+upgrade``) converts a trusted old bundle.
+
+:func:`check_compatible` refuses a bundle of another task, baseline or policy shape, naming
+the mismatch (``--resume`` and ``evovla eval`` exit 2 on it).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import random
 import re
 import shutil
 import time
-from dataclasses import dataclass
+import warnings
+import zipfile
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -37,11 +54,21 @@ import torch as th
 
 from evovla_sb3.errors import EvoVLAError
 from evovla_sb3.training.config import TrainConfig, config_from_dict
+from evovla_sb3.training.safe_model import (
+    UnsafeFileError,
+    check_model_file,
+    load_model,
+    save_model,
+    weights_only_load,
+)
 
 __all__ = [
     "BUNDLE_FORMAT",
     "Bundle",
     "BundleError",
+    "CorruptBundleError",
+    "UnsafeBundleError",
+    "UnsafeBundleWarning",
     "check_compatible",
     "copy_shaping_weights",
     "latest_bundle",
@@ -52,10 +79,14 @@ __all__ = [
     "restore_shaping",
     "save_bundle",
     "shaping_state",
+    "upgrade_bundle",
 ]
 
-BUNDLE_FORMAT = "evovla-bundle-v1"
+BUNDLE_FORMAT = "evovla-bundle-v2"
+#: formats before safe bundles: their model.zip, rng.pt and shaping_state.pt hold pickles
+LEGACY_FORMATS = ("evovla-bundle-v1",)
 META = "bundle.json"
+MODEL = "model.zip"
 ANCHOR = "anchor_policy.pt"  # optional: the clone anchor's weights (tensors only)
 STEP_DIR = re.compile(r"^step_(\d+)$")
 # per-env buffers of LongHorizonMemory: episode state, reset at every episode start
@@ -64,6 +95,46 @@ _LHM_EPISODE_BUFFERS = ("items", "valid", "timestamps", "uses", "t", "gru_state"
 
 class BundleError(EvoVLAError, ValueError):
     """A checkpoint bundle that is missing, incomplete, or does not fit the request."""
+
+
+class UnsafeBundleError(BundleError):
+    """A bundle file that would only load by unpickling objects (refused without trust)."""
+
+
+class CorruptBundleError(BundleError):
+    """A bundle file whose bytes differ from the SHA-256 in ``bundle.json``."""
+
+
+class UnsafeBundleWarning(UserWarning):
+    """A bundle loaded with ``trust_pickle``: some of its files were unpickled."""
+
+
+def _fix(path: Path) -> str:
+    return (
+        f"If {path} comes from a source you trust, convert it once with `evovla bundle "
+        f"upgrade {path}` (or pass --trust-pickle)"
+    )
+
+
+def _sha256(file: Path) -> str:
+    digest = hashlib.sha256()
+    with open(file, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _tensors_only(obj):
+    """``obj`` with numpy arrays as tensors, numpy scalars as Python numbers (weights-only)."""
+    if isinstance(obj, dict):
+        return {k: _tensors_only(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(_tensors_only(v) for v in obj)
+    if isinstance(obj, np.ndarray):
+        return th.from_numpy(obj.copy())
+    if isinstance(obj, np.generic):
+        return obj.item()
+    return obj
 
 
 def policy_spec(observation_space, action_space) -> dict[str, Any]:
@@ -76,18 +147,21 @@ def policy_spec(observation_space, action_space) -> dict[str, Any]:
 
 
 def rng_state() -> dict:
-    return {
-        "torch": th.get_rng_state(),
-        "numpy": np.random.get_state(),  # noqa: NPY002 - SB3 seeds the legacy global one
-        "python": random.getstate(),
-    }
+    """The global torch / numpy / python RNG states: a uint8 tensor, ints and lists only."""
+    numpy_state = np.random.get_state()  # noqa: NPY002 - SB3 seeds the legacy global one
+    return _safe_rng(
+        {"torch": th.get_rng_state(), "numpy": numpy_state, "python": random.getstate()}
+    )
 
 
 def restore_rng(state: dict) -> None:
-    """Restore :func:`rng_state` output (the global torch / numpy / python generators)."""
+    """Restore :func:`rng_state` output (the global torch / numpy / python generators);
+    also the numpy / tuple states of bundles written before safe bundles."""
     th.set_rng_state(state["torch"])
-    np.random.set_state(state["numpy"])  # noqa: NPY002
-    random.setstate(state["python"])
+    name, key, pos, has_gauss, gauss = state["numpy"]
+    np.random.set_state((name, np.asarray(key, np.uint32), pos, has_gauss, gauss))  # noqa: NPY002
+    version, internal, gauss_next = state["python"]
+    random.setstate((version, tuple(internal), gauss_next))
 
 
 def shaping_state(shaping) -> dict | None:
@@ -179,14 +253,17 @@ def save_bundle(
     tmp = folder.with_name(f".tmp-{folder.name}-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()
-    model.save(tmp / "model.zip")
+    try:
+        model_objects = save_model(model, tmp / MODEL)
+    except TypeError as err:
+        raise BundleError(f"{folder}: cannot write the model without pickles ({err})") from err
     (tmp / "train_config.json").write_text(json.dumps(config.to_dict(), indent=1) + "\n")
     shaping_json = None if shaping_config is None else shaping_config.to_dict()
     (tmp / "shaping_config.json").write_text(json.dumps(shaping_json, indent=1) + "\n")
     dictionary.save(tmp / "dictionary.json")
     evaluator.save(tmp / "evaluator.pt")
     (tmp / "normalization.json").write_text(json.dumps(stats, indent=1) + "\n")
-    th.save(shaping_state(shaping), tmp / "shaping_state.pt")
+    th.save(_tensors_only(shaping_state(shaping)), tmp / "shaping_state.pt")
     th.save(rng_state(), tmp / "rng.pt")
     anchor = getattr(model, "anchor_policy", None)
     if anchor is not None:  # the clone DualValuePPO's anchor loss holds the policy to
@@ -200,10 +277,18 @@ def save_bundle(
         "algorithm": type(model).__name__,
         "policy": policy_spec(model.observation_space, model.action_space),
         "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
-        "files": sorted(p.name for p in tmp.iterdir()),
         **(extra or {}),
+        "model_objects": model_objects,
     }
-    (tmp / META).write_text(json.dumps(meta, indent=1) + "\n")  # last: marks it complete
+    return _finish(tmp, folder, meta)
+
+
+def _finish(tmp: Path, folder: Path, meta: dict) -> Path:
+    """Add the file list and SHA-256 manifest, write ``bundle.json`` last (it marks the bundle
+    complete) and move ``tmp`` to ``folder`` atomically."""
+    files = sorted(p.name for p in tmp.iterdir() if p.name != META)
+    meta = {**meta, "files": files, "sha256": {name: _sha256(tmp / name) for name in files}}
+    (tmp / META).write_text(json.dumps(meta, indent=1) + "\n")
     old = folder.with_name(f".old-{folder.name}-{os.getpid()}")
     if folder.exists():
         os.replace(folder, old)
@@ -214,7 +299,10 @@ def save_bundle(
 
 @dataclass
 class Bundle:
-    """A loaded bundle's small parts; :meth:`load_model` / :meth:`load_evaluator` load the rest."""
+    """A loaded bundle's small parts; :meth:`load_model` / :meth:`load_evaluator` load the rest.
+
+    ``trust_pickle``: the user allowed unpickling (``--trust-pickle``); ``unpickled`` names the
+    files that needed it."""
 
     path: Path
     meta: dict
@@ -222,6 +310,8 @@ class Bundle:
     shaping_config: Any
     stats: dict
     history: dict
+    trust_pickle: bool = False
+    unpickled: list[str] = field(default_factory=list)
 
     @property
     def task(self) -> str:
@@ -231,39 +321,103 @@ class Bundle:
     def step(self) -> int:
         return int(self.meta["step"])
 
+    def _load(self, name: str):
+        try:
+            return weights_only_load(self.path / name, self.trust_pickle, _fix(self.path))
+        except UnsafeFileError as err:
+            raise UnsafeBundleError(str(err)) from None
+
     def load_dictionary(self):
         from evovla_sb3.stages.dictionary import load_dictionary
 
         return load_dictionary(self.path / "dictionary.json")
 
     def load_evaluator(self, device: str = "cpu"):
+        import pickle
+
         from evovla_sb3.rewards.compact import CompactEvaluator
 
-        return CompactEvaluator.load(self.path / "evaluator.pt", device=device)
+        try:
+            return CompactEvaluator.load(self.path / "evaluator.pt", device=device)
+        except pickle.UnpicklingError:
+            raise UnsafeBundleError(
+                f"{self.path / 'evaluator.pt'}: it holds pickled objects; loading it would run "
+                f"code the file names: refused. {_fix(self.path)}"
+            ) from None
 
     def shaping_state(self) -> dict | None:
-        return th.load(self.path / "shaping_state.pt", weights_only=False)
+        state = self._load("shaping_state.pt")
+        if state is not None and state.get("tracker") is not None:  # the tracker keeps numpy
+            state["tracker"] = {
+                k: v.numpy() if isinstance(v, th.Tensor) else v for k, v in state["tracker"].items()
+            }
+        return state
 
     def rng_state(self) -> dict:
-        return th.load(self.path / "rng.pt", weights_only=False)
+        return self._load("rng.pt")
 
     def anchor_state(self) -> dict | None:
         """The clone anchor's policy weights (None: the run kept no anchor)."""
-        path = self.path / ANCHOR
-        return th.load(path, weights_only=True) if path.is_file() else None
+        return self._load(ANCHOR) if (self.path / ANCHOR).is_file() else None
 
     def load_model(self, env=None, device: str = "cpu"):
-        """The SB3 model (DualValuePPO or PPO as saved), optionally bound to ``env``."""
+        """The SB3 model (DualValuePPO or PPO as saved), optionally bound to ``env``; its
+        spaces, schedules and classes come from ``bundle.json`` (nothing is unpickled)."""
         from stable_baselines3 import PPO
 
         from evovla_sb3.algos import DualValuePPO
 
         cls = DualValuePPO if self.meta["algorithm"] == "DualValuePPO" else PPO
-        return cls.load(self.path / "model.zip", env=env, device=device)
+        objects = self.meta.get("model_objects")
+        try:
+            return load_model(
+                cls, self.path / MODEL, objects, env, device, self.trust_pickle, _fix(self.path)
+            )
+        except UnsafeFileError as err:
+            raise UnsafeBundleError(str(err)) from None
 
 
-def load_bundle(path: str | Path) -> Bundle:
-    """Read a bundle folder; :class:`BundleError` says why it is not one."""
+def _verify_manifest(path: Path, meta: dict) -> None:
+    """Every listed file's SHA-256 as ``bundle.json`` records it (:class:`CorruptBundleError`)."""
+    manifest = meta.get("sha256")
+    if not isinstance(manifest, dict) or set(manifest) != set(meta["files"]):
+        raise CorruptBundleError(
+            f"{path / META}: its SHA-256 manifest does not list every file; the bundle is "
+            "damaged: copy it again or use another checkpoint"
+        )
+    for name in meta["files"]:
+        if _sha256(path / name) != manifest[name]:
+            raise CorruptBundleError(
+                f"{path / name}: its SHA-256 differs from the one in {META} (a truncated or "
+                "corrupted copy); copy the bundle again or use another checkpoint"
+            )
+
+
+def _needs_pickle(path: Path, meta: dict) -> list[tuple[str, str]]:
+    """``[(file, refusal)]`` for the files that would only load by unpickling (nothing of them
+    is unpickled here)."""
+    found = []
+    for name in meta["files"]:
+        file = path / name
+        try:
+            if name.endswith(".pt"):
+                weights_only_load(file, fix=_fix(path))
+            elif name == MODEL:
+                check_model_file(file, _fix(path))
+        except UnsafeFileError as err:
+            found.append((name, str(err)))
+        except (zipfile.BadZipFile, KeyError, RuntimeError, OSError, EOFError, ValueError) as err:
+            raise BundleError(f"{file} is damaged ({err}); use another checkpoint") from err
+    return found
+
+
+def load_bundle(path: str | Path, trust_pickle: bool = False) -> Bundle:
+    """Read a bundle folder; :class:`BundleError` says why it is not one.
+
+    Checked before anything loads: the format, the SHA-256 of every file
+    (:class:`CorruptBundleError`), and that no file needs unpickling
+    (:class:`UnsafeBundleError`, unless ``trust_pickle``: then the bundle loads, and warns with
+    :class:`UnsafeBundleWarning`)."""
     from evovla_sb3.rewards.shaping import ShapingConfig
 
     path = Path(path)
@@ -275,13 +429,26 @@ def load_bundle(path: str | Path) -> Bundle:
         )
     try:
         meta = json.loads(meta_file.read_text())
-        if meta.get("format") != BUNDLE_FORMAT:
-            raise BundleError(
-                f"{meta_file}: format {meta.get('format')!r}, expected {BUNDLE_FORMAT!r}"
-            )
+        fmt = meta.get("format")
+        if fmt != BUNDLE_FORMAT and fmt not in LEGACY_FORMATS:
+            raise BundleError(f"{meta_file}: format {fmt!r}, expected {BUNDLE_FORMAT!r}")
         missing = [f for f in meta["files"] if not (path / f).is_file()]
         if missing:
             raise BundleError(f"{path} is incomplete: missing {missing}")
+        if fmt in LEGACY_FORMATS:
+            if not trust_pickle:
+                raise UnsafeBundleError(
+                    f"{path} was written before safe bundles ({fmt}): its {MODEL}, rng.pt and "
+                    "shaping_state.pt hold pickled objects, and loading them would run code the "
+                    f"files name: refused. {_fix(path)}"
+                )
+            unpickled = [f for f in meta["files"] if f in (MODEL, "rng.pt", "shaping_state.pt")]
+        else:
+            _verify_manifest(path, meta)
+            unsafe = _needs_pickle(path, meta)
+            if unsafe and not trust_pickle:
+                raise UnsafeBundleError(unsafe[0][1])
+            unpickled = [name for name, _ in unsafe]
         saved = json.loads((path / "train_config.json").read_text())
         # bundles saved before policy_velocities existed read all 28 proprio entries
         if isinstance(saved, dict):
@@ -293,7 +460,72 @@ def load_bundle(path: str | Path) -> Bundle:
         history = json.loads((path / "history.json").read_text())
     except (json.JSONDecodeError, KeyError, UnicodeDecodeError) as err:
         raise BundleError(f"{path} is damaged ({err}); use another checkpoint") from err
-    return Bundle(path, meta, config, shaping_config, stats, history)
+    if unpickled:
+        warnings.warn(
+            f"--trust-pickle: {path}: {', '.join(unpickled)} load by unpickling, which runs any "
+            "code they hold (you said you trust this bundle)",
+            UnsafeBundleWarning,
+            stacklevel=2,
+        )
+    return Bundle(path, meta, config, shaping_config, stats, history, trust_pickle, unpickled)
+
+
+def upgrade_bundle(old: str | Path, out: str | Path | None = None) -> Path:
+    """Rewrite a bundle (of the old format, or holding pickles) as a safe one at ``out``
+    (default: in place, atomically). Loading ``old`` unpickles it: call it only on bundles from
+    a source the user trusts. Returns the new bundle's folder."""
+    with warnings.catch_warnings():  # the caller trusts it: that is what upgrading means
+        warnings.simplefilter("ignore", UnsafeBundleWarning)
+        bundle = load_bundle(old, trust_pickle=True)
+    folder = Path(out) if out is not None else bundle.path
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    tmp = folder.with_name(f".tmp-{folder.name}-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    try:
+        model = bundle.load_model(device="cpu")
+        try:
+            model_objects = save_model(model, tmp / MODEL)
+        except TypeError as err:
+            raise BundleError(f"{old}: cannot write its model without pickles ({err})") from err
+        for name in bundle.meta["files"]:
+            if name.endswith(".json"):
+                shutil.copy2(bundle.path / name, tmp / name)
+        try:  # tensors only in every format: copied as it is
+            bundle.load_evaluator()
+        except UnsafeBundleError:
+            raise UnsafeBundleError(
+                f"{bundle.path / 'evaluator.pt'}: it holds pickled objects, which no version "
+                "writes there (the file was altered): it cannot be upgraded; use another copy"
+            ) from None
+        shutil.copy2(bundle.path / "evaluator.pt", tmp / "evaluator.pt")
+        th.save(_tensors_only(bundle.shaping_state()), tmp / "shaping_state.pt")
+        th.save(_safe_rng(bundle.rng_state()), tmp / "rng.pt")
+        anchor = bundle.anchor_state()
+        if anchor is not None:
+            th.save(_tensors_only(dict(anchor)), tmp / ANCHOR)
+        keep = {k: v for k, v in bundle.meta.items() if k not in ("files", "sha256")}
+        meta = {**keep, "format": BUNDLE_FORMAT, "model_objects": model_objects,
+                "upgraded_from": bundle.meta.get("format")}  # fmt: skip
+        if bundle.meta.get("format") == BUNDLE_FORMAT:
+            meta["upgraded_from"] = f"{BUNDLE_FORMAT} with pickles ({', '.join(bundle.unpickled)})"
+        folder = _finish(tmp, folder, meta)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    load_bundle(folder)  # the result loads with no unpickling (UnsafeBundleError if not)
+    return folder
+
+
+def _safe_rng(state: dict) -> dict:
+    """An :func:`rng_state` of any format as the safe one (uint8 tensor, ints, lists)."""
+    name, key, pos, has_gauss, gauss = state["numpy"]
+    version, internal, gauss_next = state["python"]
+    return {
+        "torch": th.as_tensor(state["torch"], dtype=th.uint8).clone(),
+        "numpy": [str(name), [int(k) for k in key], int(pos), int(has_gauss), float(gauss)],
+        "python": [int(version), [int(v) for v in internal], gauss_next],
+    }
 
 
 def latest_bundle(checkpoints: str | Path) -> Path | None:

@@ -83,10 +83,13 @@ class TrainInputError(EvoVLAError, ValueError):
 
 
 # ------------------------------------------------------------------------------ validation
-def validate_run(config: TrainConfig, out: Path, resume: bool, source=None) -> Bundle | None:
+def validate_run(
+    config: TrainConfig, out: Path, resume: bool, source=None, trust_pickle: bool = False
+) -> Bundle | None:
     """Check the whole request before any work; returns the bundle to resume from (or None).
 
-    ``source``: the EnvSource the run will train on (None: the simulator)."""
+    ``source``: the EnvSource the run will train on (None: the simulator); ``trust_pickle``:
+    resume from a bundle whose files need unpickling (one written before safe bundles)."""
     from evovla_sb3.policies import BACKBONES
 
     if source is not None and config.dagger_rounds > 0:
@@ -121,7 +124,7 @@ def validate_run(config: TrainConfig, out: Path, resume: bool, source=None) -> B
                 f"--resume: {checkpoints} holds no complete checkpoint bundle; start the run "
                 "without --resume"
             )
-        bundle = load_bundle(latest)
+        bundle = load_bundle(latest, trust_pickle)
         check_compatible(bundle, config)
         return bundle
     if latest is not None:
@@ -285,6 +288,7 @@ def run_training(
     console: Console | None = None,
     source=None,
     init_from: str | Path | None = None,
+    trust_pickle: bool = False,
 ) -> dict:
     """Run ``evovla train``; returns the report (also written to ``out/report.json``).
 
@@ -295,16 +299,17 @@ def run_training(
     (:func:`_write_outputs`).
 
     ``source`` replaces the simulator envs (see the module docstring); ``init_from`` is a
-    bundle whose policy weights the new policy starts from (same backbone and sizes).
+    bundle whose policy weights the new policy starts from (same backbone and sizes);
+    ``trust_pickle``: either may be a bundle whose files need unpickling.
 
     Raises (before any work): ConfigError, TrainInputError, BundleError, DemosError.
     """
     console = console or Console(stderr=True)
     out, cache = Path(out), cache_root(cache)
-    bundle = validate_run(config, out, resume, source)
+    bundle = validate_run(config, out, resume, source, trust_pickle)
     init_bundle = None
     if init_from is not None and bundle is None:
-        init_bundle = load_bundle(init_from)  # BundleError: not a bundle
+        init_bundle = load_bundle(init_from, trust_pickle)  # BundleError: not a bundle
         _check_same_policy(init_bundle, config)
     out.mkdir(parents=True, exist_ok=True)
     clean_partial(out / "checkpoints")
