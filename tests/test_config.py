@@ -90,7 +90,7 @@ def test_set_overrides_reach_the_trainer(monkeypatch, tmp_path):
 
     seen = {}
 
-    def fake_run(cfg, out, cache, resume, console):
+    def fake_run(cfg, out, cache, resume, console, **kwargs):
         seen["config"] = cfg
         raise SystemExit(0)
 
