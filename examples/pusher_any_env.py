@@ -5,9 +5,11 @@ comes within 5 cm of the goal, which ends the episode), declared to the pipeline
 ``EnvAdapter`` as a user declares their env (``evovla_sb3/integrations/sparse_pusher.py``). This
 script runs what the CLI runs, with the same functions:
 
-1. ``evovla demos collect --env``: scripted-expert demonstrations into a Minari dataset;
+1. ``evovla demos collect --env``: scripted-expert demonstrations into a Minari dataset, and
+   uniform-random rollouts (``--policy evovla_sb3.data.env_demos:uniform_random``);
 2. ``evovla stages discover``: the stage dictionary from the recorded poses (no task name);
-3. ``evovla calibrate``: the compact evaluator from the demonstrations' frames;
+3. ``evovla calibrate --negatives``: the compact evaluator from the demonstrations' frames,
+   the random rollouts' frames as "nothing completed";
 4. ``evovla train --env``: SB3 PPO with ``shape_env`` (shaped) and the same PPO on the env's own
    sparse reward (unshaped), ``--seeds`` each, the policy seeing the env's observation only.
 
@@ -35,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from evovla_sb3.data.env_demos import collect_env_demos, load_env_demos
+from evovla_sb3.data.env_demos import collect_env_demos, load_env_demos, uniform_random
 from evovla_sb3.integrations.sparse_pusher import SPARSE_PUSHER_ADAPTER, SPARSE_PUSHER_ID
 from evovla_sb3.rewards.calibration import CalibrationConfig
 from evovla_sb3.rewards.env_calibration import MIN_OPTIMIZER_STEPS, calibrate_env
@@ -48,9 +50,19 @@ METHODS = ("shaped", "unshaped")
 
 
 def prepare(work: Path, episodes: int, epochs: int, min_steps: int) -> tuple[Path, Path]:
-    """Demonstrations, dictionary and evaluator in ``work`` (each kept once made)."""
+    """Demonstrations, dictionary and evaluator in ``work`` (each kept once made).
+
+    The evaluator also sees ``episodes // 2`` uniform-random rollouts as "nothing completed"
+    (``calibrate_env(negatives=...)``): without them random torques advanced its tracker past
+    the approach in 5 of 6 probe episodes without moving the cylinder.
+    """
     demos_dir, dict_path, eval_path = work / "demos", work / "pusher.json", work / "pusher.pt"
     collect_env_demos(SPARSE_PUSHER_ID, episodes, demos_dir, seed=0, image_size=64)
+    negatives_dir = work / "negatives"
+    collect_env_demos(
+        SPARSE_PUSHER_ID, max(1, episodes // 2), negatives_dir, seed=500, policy=uniform_random,
+        policy_name="uniform_random", image_size=64,
+    )  # fmt: skip
     demos = load_env_demos(demos_dir)
     if not dict_path.is_file():
         dictionary = discover_env(demos, SPARSE_PUSHER_ID, SPARSE_PUSHER_ADAPTER.instruction)
@@ -60,7 +72,11 @@ def prepare(work: Path, episodes: int, epochs: int, min_steps: int) -> tuple[Pat
         dictionary.save(dict_path)
     if not eval_path.is_file():
         evaluator, report = calibrate_env(
-            demos, load_dictionary(dict_path), CalibrationConfig(epochs=epochs), min_steps=min_steps
+            demos,
+            load_dictionary(dict_path),
+            CalibrationConfig(epochs=epochs),
+            min_steps=min_steps,
+            negatives=load_env_demos(negatives_dir),
         )
         evaluator.save(eval_path)
         print(f"evaluator held out: {json.dumps(report['heldout'])}")

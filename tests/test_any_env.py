@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 
 from evovla_sb3.cli.app import app
 from evovla_sb3.data.demos import DemosError, read_manifest
-from evovla_sb3.data.env_demos import collect_env_demos, load_env_demos
+from evovla_sb3.data.env_demos import collect_env_demos, load_env_demos, uniform_random
 from evovla_sb3.errors import EvoVLAError
 from evovla_sb3.integrations.adapter import (
     EnvAdapter,
@@ -133,6 +133,20 @@ def test_discovery_calibration_and_shaped_ppo_run_without_a_task_name(pusher_dem
     raised = calibrate_env(demos, dictionary, config, min_steps=3 * steps_per_epoch)[1]
     assert raised["config"]["epochs"] >= 3  # small folders get enough optimizer steps
     assert report["heldout"]["frames"] > 0
+    negatives_dir = tmp_path / "negatives"
+    collect_env_demos(
+        SPARSE_PUSHER_ID, 2, negatives_dir, seed=500, policy=uniform_random,
+        policy_name="uniform_random", image_size=64,
+    )  # fmt: skip
+    negatives = load_env_demos(negatives_dir)
+    assert not any(d.success.any() for d in negatives)
+    with_negatives = calibrate_env(demos, dictionary, config, min_steps=0, negatives=negatives)[1]
+    extra = sum(len(d.frames) for d in negatives)
+    assert with_negatives["negative_episodes"] == 2
+    assert (
+        with_negatives["train_frames"] + with_negatives["heldout"]["frames"]
+        == report["train_frames"] + report["heldout"]["frames"] + extra
+    )
     dict_path, eval_path = tmp_path / "pusher.json", tmp_path / "pusher.pt"
     dictionary.save(dict_path)
     evaluator.save(eval_path)

@@ -115,6 +115,13 @@ def calibrate_command(
         TaskName | None,
         typer.Option(help="Discoverse-L task (not for folders of `evovla demos collect --env`)."),
     ] = None,
+    negatives: Annotated[
+        Path | None,
+        typer.Option(
+            help="With a gym env's folder: a folder of rollouts that complete no stage (e.g. "
+            "`demos collect --env ID --policy evovla_sb3.data.env_demos:uniform_random`)."
+        ),
+    ] = None,
 ) -> None:
     """Train the compact evaluator on DEMOS labelled by DICTIONARY's discovered segmentation.
 
@@ -152,6 +159,10 @@ def calibrate_command(
             from evovla_sb3.data.env_demos import load_env_demos
 
             loaded = load_env_demos(demos)
+            try:
+                negative = load_env_demos(negatives, manifest.task) if negatives else []
+            except DemosError as err:
+                raise _fail(console, err) from err
         else:
             loaded = load_demos(demos)
     with Progress(*columns, console=console) as progress:
@@ -160,7 +171,9 @@ def calibrate_command(
 
             try:
                 floor = MIN_OPTIMIZER_STEPS if epochs is None else 0  # given epochs are kept
-                evaluator, report = calibrate_env(loaded, stage_dict, config, progress, floor)
+                evaluator, report = calibrate_env(
+                    loaded, stage_dict, config, progress, floor, negative
+                )
             except ValueError as err:
                 raise _fail(console, err) from err
         else:

@@ -48,7 +48,7 @@ from evovla_sb3.data.demos import DemosError, Manifest, dataset_path, read_manif
 from evovla_sb3.fileio import file_lock
 from evovla_sb3.wrappers.providers import POSES_KEY
 
-__all__ = ["EnvDemo", "collect_env_demos", "env_dataset_id", "load_env_demos"]
+__all__ = ["EnvDemo", "collect_env_demos", "env_dataset_id", "load_env_demos", "uniform_random"]
 
 KIND = "env"
 POLICY_STREAM = 7919  # second seed word of the policy's generator (as the tasks' pacing)
@@ -74,6 +74,15 @@ class EnvDemo:
 
     def __len__(self) -> int:
         return len(self.actions)
+
+
+def uniform_random(env, rng: np.random.Generator) -> Callable[[Any], np.ndarray]:
+    """A policy factory of uniform random actions in ``env.action_space`` (a Box), drawn from
+    the episode's generator: behaviour that completes no stage, for calibration negatives
+    (``evovla demos collect --env ID --policy evovla_sb3.data.env_demos:uniform_random``)."""
+    space = env.action_space
+    low, high = np.asarray(space.low, np.float64), np.asarray(space.high, np.float64)
+    return lambda obs: rng.uniform(low, high).astype(space.dtype)
 
 
 def env_dataset_id(env_id: str, policy: str) -> str:

@@ -75,12 +75,34 @@ def env_demo_frames(demos: Sequence, dictionary, size: int) -> tuple[FrameSet, l
     )
 
 
+NEGATIVE_GROUP = 1_000_000  # group ids of negative episodes start here (apart from demos')
+
+
+def _with_negatives(frames: FrameSet, negatives: Sequence, size: int) -> FrameSet:
+    """``frames`` plus every frame of ``negatives`` labelled -1 (nothing completed)."""
+    parts = [frames]
+    for i, demo in enumerate(negatives):
+        n = len(demo.frames)
+        parts.append(
+            FrameSet(
+                resize_views(demo.frames, size),
+                np.full(n, -1, np.int64),
+                np.zeros(n, bool),
+                np.full(n, NEGATIVE_GROUP + i, np.int64),
+            )
+        )
+    return FrameSet(
+        *(np.concatenate([getattr(p, f) for p in parts]) for f in FrameSet.__annotations__)
+    )
+
+
 def calibrate_env(
     demos: Sequence,
     dictionary,
     config: CalibrationConfig | None = None,
     progress=None,
     min_steps: int = MIN_OPTIMIZER_STEPS,
+    negatives: Sequence = (),
 ):
     """Train a compact evaluator for ``dictionary`` on an env's demonstrations.
 
@@ -90,6 +112,13 @@ def calibrate_env(
             discover_env`, or one with ``boundaries`` for these demonstrations).
         config: hyper-parameters (``model.num_views`` is set from the frames; near-miss
             settings are ignored).
+        negatives: demonstrations of behaviour that completes no stage (e.g. uniform random
+            actions, :func:`~evovla_sb3.data.env_demos.uniform_random`): every frame is labelled
+            "nothing completed yet", so each stage's score is trained low on it. Measured on
+            Pusher (``bench/pusher_reward_probe.py``, 6 held-out episodes each): without them
+            random torques advanced the tracker past the approach in 5 of 6 episodes without
+            moving the cylinder; with 10 uniform-random episodes, in 1 of 6 (Gaussian torques:
+            5 -> 0).
         min_steps: ``config.epochs`` is raised until training takes this many optimizer
             steps (default :data:`MIN_OPTIMIZER_STEPS`; 0 keeps the epochs as given); the
             report's ``config.epochs`` says how many ran.
@@ -107,6 +136,8 @@ def calibrate_env(
     config = replace(config, model=replace(config.model, num_views=views), near_miss_episodes=0)
     start = time.perf_counter()
     frames, skipped = env_demo_frames(demos, dictionary, config.model.image_size)
+    if len(negatives):
+        frames = _with_negatives(frames, negatives, config.model.image_size)
     if not len(frames):
         raise ValueError(
             f"the dictionary segments none of the {len(demos)} demonstrations; rediscover it "
@@ -121,5 +152,10 @@ def calibrate_env(
     evaluator, report = fit_evaluator(
         dictionary.task_name, dictionary, frames, near_miss, config, progress, timing, start
     )
-    report.update(demos=len(demos), demos_unsegmented=skipped, near_misses="none (any env)")
+    report.update(
+        demos=len(demos),
+        demos_unsegmented=skipped,
+        negative_episodes=len(negatives),
+        near_misses="none (any env)",
+    )
     return evaluator, report
