@@ -116,9 +116,9 @@ def calibrate_env(
             actions, :func:`~evovla_sb3.data.env_demos.uniform_random`): every frame is labelled
             "nothing completed yet", so each stage's score is trained low on it. Measured on
             Pusher (``bench/pusher_reward_probe.py``, 6 held-out episodes each): without them
-            random torques advanced the tracker past the approach in 5 of 6 episodes without
-            moving the cylinder; with 10 uniform-random episodes, in 1 of 6 (Gaussian torques:
-            5 -> 0).
+            uniform random torques advanced the tracker past the approach in 5 of 6 episodes
+            without moving the cylinder; with 10 uniform-random episodes, in 1 of 6 (Gaussian
+            torques: 5 -> 0; docs/any_env.md).
         min_steps: ``config.epochs`` is raised until training takes this many optimizer
             steps (default :data:`MIN_OPTIMIZER_STEPS`; 0 keeps the epochs as given); the
             report's ``config.epochs`` says how many ran.
