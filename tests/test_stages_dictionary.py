@@ -182,3 +182,41 @@ def test_from_json_without_path_says_dictionary():
     del data["triplets"]["stage_0"]["positive"]
     with pytest.raises(StageDictionaryError, match=r"^<dictionary>: stage_0: field 'positive'"):
         from_json(data)
+
+
+def test_a_file_that_is_not_utf8_is_one_error_naming_the_fix(tmp_path):
+    path = tmp_path / "latin1.json"
+    path.write_bytes(json.dumps(good()).replace("cube", "cub\u00e9").encode("latin-1"))
+    with pytest.raises(StageDictionaryError, match="is not UTF-8 text .*save it as UTF-8"):
+        load_dictionary(path)
+
+
+def test_a_key_given_twice_is_refused_not_the_last_one_kept(tmp_path):
+    text = json.dumps(good())
+    path = tmp_path / "dup.json"
+    path.write_text(
+        text.replace('"task_name": "stack",', '"task_name": "stack", "task_name": "x",')
+    )
+    with pytest.raises(StageDictionaryError, match="field 'task_name': is given twice"):
+        load_dictionary(path)
+
+
+def test_absurd_texts_are_refused_with_the_limit(tmp_path):
+    data = good()
+    data["task_name"] = "x" * 10_000_000
+    path = tmp_path / "huge.json"
+    path.write_text(json.dumps(data))
+    with pytest.raises(StageDictionaryError, match="task_name.*10,000,000 characters.*2,000"):
+        load_dictionary(path)
+
+
+def test_cli_check_exits_2_on_a_file_that_is_not_utf8(tmp_path):
+    from typer.testing import CliRunner
+
+    from evovla_sb3.cli.app import app
+
+    path = tmp_path / "bad.json"
+    path.write_bytes(b'{"task_name": "\xff\xfe"}')
+    result = CliRunner().invoke(app, ["stages", "check", str(path)])
+    assert result.exit_code == 2 and "not UTF-8" in result.output
+    assert "Traceback" not in result.output

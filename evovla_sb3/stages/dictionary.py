@@ -112,15 +112,42 @@ class StageDictionary:
         return atomic_write_text(path, json.dumps(self.to_json(), indent=2) + "\n")
 
 
+#: longest text a dictionary field may hold, in characters: a stage text or an instruction is a
+#: sentence; a longer one is a broken file (the scorer reads a few dozen tokens of it anyway)
+MAX_TEXT_CHARS = 2_000
+#: largest dictionary file read, in bytes (the shipped ones are < 60 kB with boundaries)
+MAX_FILE_BYTES = 20_000_000
+
+
 def _require_str(obj: dict, key: str, path, stage) -> str:
     if key not in obj:
         raise StageDictionaryError(path, stage, key, "missing; add it as a string")
     value = obj[key]
     if not isinstance(value, str):
         raise StageDictionaryError(
-            path, stage, key, f"must be a string, got {type(value).__name__} {value!r}"
+            path, stage, key, f"must be a string, got {type(value).__name__} {value!r:.80}"
+        )
+    if len(value) > MAX_TEXT_CHARS:
+        raise StageDictionaryError(
+            path, stage, key, f"is {len(value):,} characters long; the limit is {MAX_TEXT_CHARS:,}"
         )
     return value
+
+
+def _no_duplicate_keys(pairs: list[tuple[str, object]]) -> dict:
+    """``json.loads``'s object hook: a key given twice is an error, not "the last one wins"."""
+    out: dict = {}
+    for key, value in pairs:
+        if key in out:
+            raise _DuplicateKey(key)
+        out[key] = value
+    return out
+
+
+class _DuplicateKey(ValueError):
+    def __init__(self, key: str) -> None:
+        super().__init__(key)
+        self.key = key
 
 
 def _stage_keys(triplets: dict, path) -> list[str]:
@@ -225,18 +252,37 @@ def load_dictionary(path: str | Path) -> StageDictionary:
     """Load and validate a stage dictionary file.
 
     Raises:
-        StageDictionaryError: unreadable file, invalid JSON, or a schema violation; the message
-            names the file, the stage and the field.
+        StageDictionaryError: unreadable file, not UTF-8, invalid JSON, a key given twice, a
+            text over :data:`MAX_TEXT_CHARS`, a file over :data:`MAX_FILE_BYTES`, or a schema
+            violation; the message names the file, the stage and the field.
     """
     path = Path(path)
     try:
-        text = path.read_text()
+        size = path.stat().st_size
+        if size > MAX_FILE_BYTES:
+            raise StageDictionaryError(
+                path, None, "<file>", f"is {size:,} bytes; the limit is {MAX_FILE_BYTES:,}"
+            )
+        text = path.read_bytes().decode("utf-8")
     except OSError as err:
         raise StageDictionaryError(
             path, None, "<file>", f"cannot be read ({err.strerror})"
         ) from err
+    except UnicodeDecodeError as err:
+        raise StageDictionaryError(
+            path,
+            None,
+            "<file>",
+            f"is not UTF-8 text (byte {err.start}: {err.reason}); save it as UTF-8 JSON",
+        ) from err
     try:
-        data = json.loads(text)
+        data = json.loads(text, object_pairs_hook=_no_duplicate_keys)
+    except _DuplicateKey as err:
+        raise StageDictionaryError(
+            path, None, err.key, "is given twice in one object; keep one"
+        ) from err
+    except RecursionError as err:
+        raise StageDictionaryError(path, None, "<json>", "is nested too deeply") from err
     except json.JSONDecodeError as err:
         raise StageDictionaryError(
             path,
