@@ -25,7 +25,8 @@ from typer.testing import CliRunner
 from evovla_sb3.cli import app
 from evovla_sb3.stages.offline import discovery_fingerprint
 from evovla_sb3.training.bundle import _LHM_EPISODE_BUFFERS as _EPISODE_BUFFERS
-from evovla_sb3.training.bundle import latest_bundle, load_bundle
+from evovla_sb3.training.bundle import load_bundle
+from evovla_sb3.training.checkpoints import latest_bundle
 
 runner = CliRunner()
 

@@ -21,15 +21,13 @@ from evovla_sb3.training.bundle import (
     CorruptBundleError,
     UnsafeBundleError,
     UnsafeBundleWarning,
-    check_compatible,
-    latest_bundle,
     load_bundle,
-    prune_bundles,
     restore_rng,
     restore_shaping,
     save_bundle,
     upgrade_bundle,
 )
+from evovla_sb3.training.checkpoints import check_compatible, latest_bundle, prune_bundles
 from evovla_sb3.training.config import ConfigError, TrainConfig, config_from_dict, load_config
 from evovla_sb3.training.envs import make_venv, shaping_config_for, shaping_of
 from evovla_sb3.training.report import (
@@ -487,7 +485,7 @@ def test_policies_read_the_velocities_with_cameras_only_by_default():
 def test_velocity_setting_compares_by_its_effect_in_bundle_shapes():
     from types import SimpleNamespace
 
-    from evovla_sb3.training.bundle import shape_diff
+    from evovla_sb3.training.checkpoints import shape_diff
 
     privileged = {"baseline": "bc_ppo", "privileged": True}
     unset = SimpleNamespace(config=config_from_dict(privileged))

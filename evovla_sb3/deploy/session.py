@@ -113,7 +113,7 @@ def finetune_config(
     what the protocol fixes: the task, ``steps`` PPO steps, one env (one robot), the bundle's
     policy architecture (BC starts from its weights), ``episodes`` final episodes, no DAgger.
     A robot other than ``sim`` needs ``demos_dir`` (demonstrations recorded on it)."""
-    from evovla_sb3.training.bundle import POLICY_FIELDS
+    from evovla_sb3.training.checkpoints import POLICY_FIELDS
     from evovla_sb3.training.config import TrainConfig, config_from_dict
 
     theirs = bundle.config.to_dict()

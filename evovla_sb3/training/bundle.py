@@ -40,7 +40,6 @@ import hashlib
 import json
 import os
 import random
-import re
 import shutil
 import time
 import warnings
@@ -69,12 +68,9 @@ __all__ = [
     "CorruptBundleError",
     "UnsafeBundleError",
     "UnsafeBundleWarning",
-    "check_compatible",
     "copy_shaping_weights",
-    "latest_bundle",
     "load_bundle",
     "policy_spec",
-    "prune_bundles",
     "restore_rng",
     "restore_shaping",
     "save_bundle",
@@ -88,7 +84,6 @@ LEGACY_FORMATS = ("evovla-bundle-v1",)
 META = "bundle.json"
 MODEL = "model.zip"
 ANCHOR = "anchor_policy.pt"  # optional: the clone anchor's weights (tensors only)
-STEP_DIR = re.compile(r"^step_(\d+)$")
 # per-env buffers of LongHorizonMemory: episode state, reset at every episode start
 _LHM_EPISODE_BUFFERS = ("items", "valid", "timestamps", "uses", "t", "gru_state", "prev_x")
 
@@ -526,89 +521,3 @@ def _safe_rng(state: dict) -> dict:
         "numpy": [str(name), [int(k) for k in key], int(pos), int(has_gauss), float(gauss)],
         "python": [int(version), [int(v) for v in internal], gauss_next],
     }
-
-
-def latest_bundle(checkpoints: str | Path) -> Path | None:
-    """The complete bundle with the highest step under ``checkpoints`` (None if none)."""
-    folder = Path(checkpoints)
-    if not folder.is_dir():
-        return None
-    best, best_step = None, -1
-    for child in folder.iterdir():
-        match = STEP_DIR.match(child.name)
-        if match and (child / META).is_file() and int(match.group(1)) > best_step:
-            best, best_step = child, int(match.group(1))
-    return best
-
-
-def prune_bundles(checkpoints: str | Path, keep: int = 3) -> list[Path]:
-    """Delete all but the ``keep`` highest-step complete bundles under ``checkpoints``, and
-    the step-0 bundle: the BC clone PPO started from (``init_from`` of later studies)."""
-    folder = Path(checkpoints)
-    steps = []
-    for child in folder.iterdir() if folder.is_dir() else []:
-        match = STEP_DIR.match(child.name)
-        if match and (child / META).is_file():
-            steps.append((int(match.group(1)), child))
-    doomed = [path for step, path in sorted(steps)[:-keep] if step > 0] if keep > 0 else []
-    for path in doomed:
-        shutil.rmtree(path, ignore_errors=True)
-    return doomed
-
-
-def clean_partial(checkpoints: str | Path) -> list[Path]:
-    """Remove the temporary folders a killed :func:`save_bundle` left; returns them."""
-    folder = Path(checkpoints)
-    removed = []
-    if folder.is_dir():
-        for child in folder.iterdir():
-            if child.name.startswith((".tmp-", ".old-")):
-                shutil.rmtree(child, ignore_errors=True)
-                removed.append(child)
-    return removed
-
-
-# the config fields that change what the policy sees or how it is built
-SHAPE_FIELDS = (
-    "task",
-    "baseline",
-    "image_size",
-    "backbone",
-    "features_dim",
-    "ablations",
-    "privileged",
-    "policy_velocities",
-)
-
-
-#: the fields that fix the policy's architecture (its observation keys and sizes)
-POLICY_FIELDS = tuple(k for k in SHAPE_FIELDS if k != "task")
-
-
-def _shape_view(config: TrainConfig) -> dict:
-    # the velocities field compares by its effect (unset resolves per mode)
-    return {**config.to_dict(), "policy_velocities": config.reads_velocities}
-
-
-def shape_diff(bundle: Bundle, config: TrainConfig, fields=SHAPE_FIELDS) -> dict[str, tuple]:
-    """``{field: (bundle's value, config's value)}`` for the ``fields`` where they differ."""
-    theirs, ours = _shape_view(bundle.config), _shape_view(config)
-    return {k: (theirs.get(k), ours.get(k)) for k in fields if theirs.get(k) != ours.get(k)}
-
-
-def check_compatible(bundle: Bundle, config: TrainConfig, where: str = "--resume") -> None:
-    """Raise :class:`BundleError` if ``bundle`` cannot continue / serve ``config``."""
-    theirs = bundle.config.to_dict()
-    ours = config.to_dict()
-    diff = shape_diff(bundle, config)
-    if diff:
-        detail = ", ".join(f"{k}: bundle {a!r} vs requested {b!r}" for k, (a, b) in diff.items())
-        raise BundleError(
-            f"{where}: checkpoint {bundle.path} does not fit this run ({detail}); use the "
-            "same settings, or another --out folder for a new run"
-        )
-    if theirs["n_envs"] != ours["n_envs"]:
-        raise BundleError(
-            f"{where}: checkpoint {bundle.path} was trained with n_envs={theirs['n_envs']}, "
-            f"this run asks n_envs={ours['n_envs']}; resume with the same n_envs"
-        )

@@ -41,15 +41,17 @@ from evovla_sb3.errors import EvoVLAError
 from evovla_sb3.evaluation.checkpoint import EVAL_SEED_OFFSET, evaluate_model
 from evovla_sb3.training.bundle import (
     Bundle,
-    check_compatible,
-    clean_partial,
     copy_shaping_weights,
-    latest_bundle,
     load_bundle,
-    prune_bundles,
     restore_rng,
     restore_shaping,
     save_bundle,
+)
+from evovla_sb3.training.checkpoints import (
+    check_compatible,
+    clean_partial,
+    latest_bundle,
+    prune_bundles,
 )
 from evovla_sb3.training.config import TrainConfig
 from evovla_sb3.training.envs import TRAIN_SEED_OFFSET, make_venv, shaping_config_for, shaping_of
@@ -271,7 +273,7 @@ class _Run:
 def _check_same_policy(bundle: Bundle, config: TrainConfig) -> None:
     """``init_from``'s policy must have the architecture ``config`` builds (its task may
     differ): the same baseline, image size, backbone, width and ablations."""
-    from evovla_sb3.training.bundle import POLICY_FIELDS, shape_diff
+    from evovla_sb3.training.checkpoints import POLICY_FIELDS, shape_diff
 
     for key, (theirs, ours) in shape_diff(bundle, config, POLICY_FIELDS).items():
         raise TrainInputError(
