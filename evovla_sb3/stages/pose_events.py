@@ -155,7 +155,7 @@ def _cm(metres: float | None) -> int:
     return int(round((metres or 0.0) * 100))
 
 
-def describe_pose_event(event: Event, start: dict[str, np.ndarray] | None = None) -> Triplet:
+def describe_pose_event(event: Event) -> Triplet:
     """The triplet of the stage ``event`` ends (positive, negative, hard negative)."""
     o = _name(event.obj)
     if event.kind == "arrive":

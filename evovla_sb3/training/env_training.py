@@ -27,14 +27,13 @@ Example::
 from __future__ import annotations
 
 import json
-import math
 import time
 from pathlib import Path
 from typing import Annotated, Literal
 
 import gymnasium as gym
 import numpy as np
-from pydantic import AfterValidator, Field, model_validator
+from pydantic import Field, model_validator
 
 from evovla_sb3.fileio import atomic_write_text
 from evovla_sb3.rewards.shaping import ShapingConfig
@@ -43,18 +42,12 @@ from evovla_sb3.settings import ConfigError, Settings
 __all__ = ["EnvPPOSettings", "EnvTrainConfig", "make_env_factory", "train_env"]
 
 
-def _finite_positive(value: float) -> float:
-    if not math.isfinite(value) or value <= 0:
-        raise ValueError("must be a finite number > 0")
-    return value
-
-
 class EnvPPOSettings(Settings):
     """SB3 ``PPO`` hyper-parameters of the any-env path (SB3's meanings and defaults, except
     ``n_steps`` 512 per env and a [64, 64] network).
 
     Attributes:
-        learning_rate: Adam step size, finite > 0.
+        learning_rate: Adam step size, in (0, 1).
         n_steps: steps per env per rollout, int in [8, 65536].
         batch_size: minibatch size, int in [2, 65536].
         n_epochs: passes over each rollout, int in [1, 100].
@@ -66,7 +59,7 @@ class EnvPPOSettings(Settings):
     """
 
     _what = "ppo"
-    learning_rate: Annotated[float, AfterValidator(_finite_positive)] = 3e-4
+    learning_rate: float = Field(3e-4, gt=0, lt=1, allow_inf_nan=False)
     n_steps: int = Field(512, ge=8, le=65536)
     batch_size: int = Field(64, ge=2, le=65536)
     n_epochs: int = Field(10, ge=1, le=100)
