@@ -35,10 +35,9 @@ from rich.table import Table  # noqa: E402
 from evovla_sb3.data.collect import expert_demo  # noqa: E402
 from evovla_sb3.envs import make_env, task_class  # noqa: E402
 from evovla_sb3.envs.perturbations import NEAR_MISS_POLICIES  # noqa: E402
-from evovla_sb3.rewards.calibration import (  # noqa: E402
+from evovla_sb3.rewards.calibration import frame_scores, heldout_figures  # noqa: E402
+from evovla_sb3.rewards.calibration_frames import (  # noqa: E402
     FrameSet,
-    frame_scores,
-    heldout_figures,
     near_miss_frames,
     segment_labels,
 )

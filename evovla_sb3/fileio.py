@@ -1,11 +1,11 @@
 """Crash- and concurrency-safe files: atomic writes and inter-process locks.
 
 Every artefact the project caches or reports (dictionaries, evaluators, stats, manifests,
-report.json, DAgger rounds, stage maps) is written by :func:`atomic_write`: to a temporary file
-in the same folder whose name is unique to this process and call, then renamed over the target
-in one step. A reader never sees half a file, a crash leaves the old file (or none), and two
-processes writing the same path at once each rename a complete file of their own (the last one
-wins) instead of truncating each other's temporary file.
+report.json, figures, videos, DAgger rounds, stage maps) is written by :func:`atomic_write`: to a
+temporary file in the same folder whose name is unique to this process and call, then renamed
+over the target in one step. A reader never sees half a file, a crash leaves the old file (or
+none), and two processes writing the same path at once each rename a complete file of their own
+(the last one wins) instead of truncating each other's temporary file.
 
 :func:`file_lock` serializes work between processes (two `evovla train` trials preparing the
 same demonstrations into one cache): an exclusive ``flock`` on a lock file, released when the
@@ -22,12 +22,13 @@ Example::
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import os
 import uuid
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
-__all__ = ["atomic_write", "atomic_write_text", "file_lock"]
+__all__ = ["atomic_savefig", "atomic_write", "atomic_write_text", "file_lock", "file_sha256"]
 
 
 def atomic_write(path: str | Path, write: Callable[[Path], None], suffix: str = "") -> Path:
@@ -52,6 +53,13 @@ def atomic_write_text(path: str | Path, text: str) -> Path:
     return atomic_write(path, lambda tmp: tmp.write_text(text))
 
 
+def atomic_savefig(fig, path: str | Path, **kwargs) -> Path:
+    """Save a matplotlib figure to ``path`` atomically (format from the suffix; ``kwargs``
+    go to ``savefig``)."""
+    path = Path(path)
+    return atomic_write(path, lambda tmp: fig.savefig(tmp, **kwargs), suffix=path.suffix)
+
+
 @contextlib.contextmanager
 def file_lock(path: str | Path) -> Iterator[Path]:
     """Hold an exclusive inter-process lock on ``path`` (created if missing) for the block.
@@ -69,3 +77,12 @@ def file_lock(path: str | Path) -> Iterator[Path]:
             yield path
         finally:
             fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+def file_sha256(path: str | Path) -> str:
+    """SHA-256 (hex) of a file, read in 1 MiB blocks (demonstration checksums, bundle manifests)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        while block := handle.read(1 << 20):
+            digest.update(block)
+    return digest.hexdigest()

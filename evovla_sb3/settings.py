@@ -33,6 +33,7 @@ from pydantic import BaseModel, ConfigDict, ValidationError
 from pydantic.fields import FieldInfo
 
 from evovla_sb3.errors import InvalidConfigError
+from evovla_sb3.loading import MAX_TEXT_CHARS
 
 __all__ = ["ConfigError", "Settings", "apply_overrides", "parse_override"]
 
@@ -44,7 +45,10 @@ class ConfigError(InvalidConfigError):
 class Settings(BaseModel):
     """Base of the typed configs: unknown keys refused, types strict, assignments validated."""
 
-    model_config = ConfigDict(extra="forbid", strict=True, validate_assignment=True)
+    # str_max_length: no setting is a text of more than a line (names, paths, choices)
+    model_config = ConfigDict(
+        extra="forbid", strict=True, validate_assignment=True, str_max_length=MAX_TEXT_CHARS
+    )
 
     #: what a problem is called in messages without a source
     _what: ClassVar[str] = "config"
@@ -173,6 +177,8 @@ def _problem(model: type[BaseModel], error: dict) -> str:
         return f"{key} = {value!r} must be a finite number"
     if kind in ("string_type", "string_too_short"):
         return f"{key} = {value!r} must be a non-empty string"
+    if kind == "string_too_long":
+        return f"{key} is {len(value):,} characters long; the limit is {MAX_TEXT_CHARS:,}"
     if kind in ("model_type", "dict_type"):
         return f"{key} must be a table of settings"
     if kind == "value_error":  # our validators write the sentence; a nested table's is placed

@@ -86,7 +86,71 @@ def make():
         env.close()
 
 
+#: the start of a stand-in for `evovla train` in study tests: its imports and flags (``a``)
+FAKE_TRAIN_HEAD = """import argparse, importlib.util, json, os, sys, time
+from pathlib import Path
+
+p = argparse.ArgumentParser()
+for flag in ("--config", "--out", "--cache"):
+    p.add_argument(flag)
+p.add_argument("--json", action="store_true")
+p.add_argument("--resume", action="store_true")
+p.add_argument("--trust-pickle", action="store_true")
+a = p.parse_args()
+"""
+
+
 # ------------------------------------------------------------------------------ bundles
+SMALL_POLICY = dict(backbone="cnn", chunk_size=8, features_dim=16, net_arch=dict(pi=[16], vf=[16]))
+
+
+def save_tiny_bundle(folder):
+    """A tiny DualValuePPO after one rollout on the real shaped env stack (32 px, 2 envs,
+    12-step episodes), saved as the bundle ``folder``: ``(config, model, venv, folder)``; the
+    caller closes ``venv``. A few seconds: what bundle tests need without a training run."""
+    from evovla_sb3.algos import DualValuePPO
+    from evovla_sb3.data.stats import load_task_stats
+    from evovla_sb3.policies import EvoVLAPolicy
+    from evovla_sb3.rewards.compact import load_default_evaluator
+    from evovla_sb3.stages.pipeline import load_shipped_dictionary
+    from evovla_sb3.training.bundle import save_bundle
+    from evovla_sb3.training.config import config_from_dict
+    from evovla_sb3.training.envs import make_venv, shaping_config_for, shaping_of
+    from evovla_sb3.training.report import new_history
+
+    cfg = config_from_dict(
+        {
+            "image_size": 32,
+            "n_envs": 2,
+            "max_episode_steps": 12,
+            "features_dim": 16,
+            "ppo": {"n_steps": 16, "batch_size": 16, "n_epochs": 1},
+        }
+    )
+    stats = load_task_stats("stack")
+    evaluator, dictionary = load_default_evaluator("stack"), load_shipped_dictionary("stack")
+    shaping_config = shaping_config_for(cfg)
+    venv = make_venv("stack", 2, 32, stats, shaping_config, evaluator, dictionary, 12)
+    model = DualValuePPO(
+        EvoVLAPolicy, venv, n_steps=16, batch_size=16, n_epochs=1, seed=0,
+        policy_kwargs=SMALL_POLICY,
+    )  # fmt: skip
+    model.learn(32)
+    save_bundle(
+        folder,
+        model=model,
+        config=cfg,
+        shaping_config=shaping_config,
+        dictionary=dictionary,
+        evaluator=evaluator,
+        stats=stats,
+        shaping=shaping_of(venv),
+        history=new_history(),
+        extra={"hr_stage_map": None},
+    )
+    return cfg, model, venv, folder
+
+
 class WritesFile:
     """A pickle that creates ``path`` when it is loaded (stands for any code a pickle runs)."""
 

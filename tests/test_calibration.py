@@ -16,14 +16,13 @@ from evovla_sb3.cli.app import app
 from evovla_sb3.rewards import calibration, compact
 from evovla_sb3.rewards.calibration import (
     CalibrationConfig,
-    FrameSet,
     TextIndex,
     calibrate,
     calibration_loss,
-    segment_labels,
     split_groups,
     train_evaluator,
 )
+from evovla_sb3.rewards.calibration_frames import FrameSet, segment_labels
 from evovla_sb3.rewards.compact import CompactConfig, CompactEvaluator
 from evovla_sb3.stages.dictionary import StageDictionary, Triplet
 from evovla_sb3.stages.pipeline import shipped_dictionary_path
@@ -132,6 +131,53 @@ def test_training_loss_falls_and_is_deterministic():
     sims, _ = a.similarities(frames.images, TOY)
     done = frames.stage >= 0
     assert (sims[done, :, 0].argmax(1) == frames.stage[done]).mean() > 0.9
+
+
+def test_an_interrupted_training_continues_after_its_last_committed_epoch(tmp_path):
+    frames = toy_frames(n_per_stage=6)
+    nm = FrameSet(frames.images[:4], np.ones(4, np.int64), np.zeros(4, bool), np.zeros(4, np.int64))
+    config = CalibrationConfig(epochs=4, batch_size=16, seed=3)
+    straight = toy_evaluator(seed=3)
+    history = train_evaluator(straight, TOY, frames, nm, config)
+    steps = -(-(len(frames) + len(nm)) // 16)
+
+    class Killed(Exception):
+        pass
+
+    seen = [0]
+
+    def kill_in_epoch_3(n, loss):
+        seen[0] += n
+        if seen[0] > 2 * steps:
+            raise Killed
+
+    state = calibration.EpochState(tmp_path / "ckpt.pt.partial")
+    with pytest.raises(Killed):
+        train_evaluator(toy_evaluator(seed=3), TOY, frames, nm, config, kill_in_epoch_3, state)
+    assert state.resumed_at == 0 and state.path.is_file()
+    advanced = []
+    resumed = toy_evaluator(seed=3)
+    again = train_evaluator(
+        resumed, TOY, frames, nm, config, lambda n, _: advanced.append(n), state
+    )
+    assert state.resumed_at == 2 and again == history  # two epochs were not redone
+    assert advanced[0] == 2 * steps and sum(advanced) == 4 * steps  # the bar counts them
+    for (name, pa), pb in zip(
+        straight.tower.state_dict().items(), resumed.tower.state_dict().values(), strict=True
+    ):
+        assert torch.equal(pa, pb), name  # the same weights as the uninterrupted training
+    # another setting does not continue that state: it trains afresh
+    other = calibration.EpochState(state.path)
+    train_evaluator(
+        toy_evaluator(seed=3),
+        TOY,
+        frames,
+        nm,
+        CalibrationConfig(epochs=2, batch_size=16, seed=3),
+        None,
+        other,
+    )
+    assert other.resumed_at == 0
 
 
 @pytest.fixture(scope="module")

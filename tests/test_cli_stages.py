@@ -130,7 +130,7 @@ def test_missing_file_exits_2(tmp_path):
     result = _check(path, "--json")
     assert result.exit_code == 2
     assert result.stdout == ""
-    assert str(path) in result.stderr and "cannot be read" in result.stderr
+    assert str(path) in result.stderr and "does not exist" in result.stderr
 
 
 def test_invalid_json_exits_2(tmp_path):

@@ -1,30 +1,25 @@
 """`evovla train` end to end on tiny sizes, `evovla eval --policy BUNDLE`, input errors, resume.
 
 One module-scoped run (32x32 images, 2 demos, 64 PPO steps, 40-step episodes) in a temporary
-cache feeds the tests of its outputs; the SIGKILL test reuses the cache (demos, dictionary and
-evaluator are prepared once). Images are 32 px, not 16: Minari stores 16x16 uint8 frames as
-ragged object arrays (measured here), which the demo loaders cannot read back.
+cache feeds the tests of its outputs (SIGKILL and --resume of every phase: test_kill_safety.py).
+Images are 32 px, not 16: Minari stores 16x16 uint8 frames as ragged object arrays (measured
+here), which the demo loaders cannot read back.
 """
 
 from __future__ import annotations
 
 import json
-import os
-import signal
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-import torch as th
 from conftest import TINY_TRAIN, legacy_copy, malicious_copy
 from typer.testing import CliRunner
 
 from evovla_sb3.cli import app
 from evovla_sb3.stages.offline import discovery_fingerprint
-from evovla_sb3.training.bundle import _LHM_EPISODE_BUFFERS as _EPISODE_BUFFERS
 from evovla_sb3.training.bundle import load_bundle
 from evovla_sb3.training.checkpoints import latest_bundle
 
@@ -238,71 +233,6 @@ def test_resume_errors_exit_2(tiny_run, tmp_path):
     )
     result = runner.invoke(app, [*args, "--cache", str(cache)])  # no --resume on a used --out
     assert result.exit_code == 2 and "already holds a run" in result.stderr
-
-
-def test_sigkill_mid_training_then_resume_reaches_the_total(tiny_run, tmp_path):
-    _, cache, _, _ = tiny_run
-    total = 192
-    config = _config(tmp_path, "long", total_steps=total, eval_every=64, checkpoint_every=32)
-    out = tmp_path / "run"
-    cmd = [
-        sys.executable,
-        "-m",
-        "evovla_sb3.cli",
-        "train",
-        "--config",
-        str(config),
-        "--out",
-        str(out),
-        "--cache",
-        str(cache),
-    ]
-    env = {**os.environ, "MUJOCO_GL": "egl"}
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
-    try:
-        deadline = time.time() + 240
-        while time.time() < deadline:
-            latest = latest_bundle(out / "checkpoints")
-            if latest is not None and load_bundle(latest).step >= 64:
-                break
-            assert proc.poll() is None, "the run ended before it could be killed"
-            time.sleep(0.2)
-        else:
-            pytest.fail("no checkpoint at step >= 64 within 240 s")
-        os.kill(proc.pid, signal.SIGKILL)
-    finally:
-        proc.wait()
-    killed_at = load_bundle(latest_bundle(out / "checkpoints")).step
-    assert killed_at < total
-    assert not (out / "report.json").exists()
-    result = subprocess.run([*cmd, "--resume", "--json"], capture_output=True, text=True, env=env)
-    assert result.returncode == 0, result.stderr[-2000:]
-    report = json.loads(result.stdout.strip().splitlines()[-1])
-    assert report["steps"] >= total
-    full = json.loads((out / "report.json").read_text())
-    assert full["resumed"] is True
-    steps = [r["step"] for r in full["reward_terms"]]
-    assert steps == sorted(steps) and steps[0] == 32 and steps[-1] >= total  # no gap, no repeat
-    assert len(steps) == len(set(steps))
-    evals = [e["step"] for e in full["learning_curve"]]
-    assert evals[:2] == [0, 64]  # the periodic evaluations before the kill are kept
-    names = sorted(p.name for p in (out / "checkpoints").iterdir())
-    assert all(n.startswith("step_") for n in names)  # no partial bundle left behind
-    for name in names:
-        assert load_bundle(out / "checkpoints" / name).step <= report["steps"]
-    assert load_bundle(out / "final").step == report["steps"]
-    assert any((out / "tb").rglob("events.out.tfevents.*"))
-    # fine-tuning state across the kill: the anchor is still the clone (not the resumed policy),
-    # and the frozen LHM memory's weights never moved
-    final, first = load_bundle(out / "final"), load_bundle(out / "checkpoints" / names[0])
-    anchor, clone = final.anchor_state(), first.anchor_state()
-    assert anchor is not None and anchor.keys() == clone.keys()
-    assert all(th.equal(anchor[k], clone[k]) for k in anchor)
-    policy = final.load_model().policy.state_dict()
-    assert not all(th.equal(policy[k], anchor[k]) for k in anchor)  # PPO moved the policy
-    lhm_a, lhm_b = (b.shaping_state()["lhm"]["module"] for b in (final, first))
-    weights = [k for k in lhm_a if k.split(".")[-1] not in _EPISODE_BUFFERS]
-    assert weights and all(th.equal(lhm_a[k], lhm_b[k]) for k in weights)
 
 
 def test_track_wandb_writes_an_offline_run_with_the_config_and_figures(tmp_path, monkeypatch):

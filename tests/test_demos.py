@@ -1,14 +1,10 @@
-"""`evovla demos collect`: Minari layout, ground truth kept apart, videos, determinism, resuming
-after a SIGKILL, and the CLI contract (JSON line on stdout, exit codes)."""
+"""`evovla demos collect`: Minari layout, ground truth kept apart, videos, determinism, and the
+CLI contract (JSON line on stdout, exit codes). Resuming after a SIGKILL: test_kill_safety.py."""
 
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -20,7 +16,7 @@ from rich.console import Console
 from typer.testing import CliRunner
 
 from evovla_sb3.cli import app
-from evovla_sb3.data.collect import EPISODES_DIR, collect_demos
+from evovla_sb3.data.collect import collect_demos
 from evovla_sb3.data.demos import (
     CAMERAS,
     DemosError,
@@ -200,47 +196,6 @@ def test_missing_and_foreign_folders_raise(tmp_path):
         load_demos(tmp_path / "nowhere")
     with pytest.raises(DemosError, match="not a demonstration folder"):
         load_demos(tmp_path)
-
-
-def test_sigkill_then_rerun_equals_uninterrupted(reference, tmp_path):
-    out = tmp_path / "killed"
-    cmd = [sys.executable, "-m", "evovla_sb3.cli", "demos", "collect", "--task", TASK]
-    cmd += ["--episodes", str(EPISODES), "--seed", str(SEED), "--image-size", str(SIZE)]
-    cmd += ["--out", str(out)]
-    proc = subprocess.Popen(
-        cmd,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        env={**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")},
-    )
-    episodes = out / EPISODES_DIR
-    deadline = time.monotonic() + 120
-    try:
-        while not (episodes.is_dir() and any(episodes.iterdir())):
-            assert proc.poll() is None, proc.stderr.read().decode()
-            assert time.monotonic() < deadline, "no episode committed in 120 s"
-            time.sleep(0.02)
-        proc.send_signal(signal.SIGKILL)
-    finally:
-        proc.kill()
-        proc.wait()
-        proc.stderr.close()
-    assert proc.returncode == -signal.SIGKILL
-    committed = sorted(p.name for p in episodes.iterdir())
-    assert 1 <= len(committed) < EPISODES, committed
-    manifest = Manifest.read(out)
-    assert manifest is not None and not manifest.complete
-    with pytest.raises(DemosError, match="unfinished collection"):
-        load_demos(out)
-    with pytest.raises(DemosError, match="unfinished collection"):
-        load_ground_truth(out)
-
-    _collect(out)  # the same request resumes the folder
-    assert read_manifest(out).complete
-    assert not (out / EPISODES_DIR).exists()
-    _assert_same_demos(reference, out)
-    for a, b in zip(load_ground_truth(reference), load_ground_truth(out), strict=True):
-        np.testing.assert_array_equal(a.stage_gt, b.stage_gt)
 
 
 # -- CLI ------------------------------------------------------------------------------------------

@@ -108,7 +108,7 @@ def test_unseen_task_protocol_reports_before_and_after(tiny_bundle):
         (["--robot", "no_such_module:Arm"], "importable"),
         (["--robot", "evovla_sb3.deploy.safety:SafetyMonitor"], "not a subclass"),
         (["--no-tags", "--occlude-tags-at", "3"], "needs tags"),
-        (["--safety", "{tmp}/safety_bad.toml"], "unknown key 'workspace'"),
+        (["--safety", "{tmp}/safety_bad.toml"], "workspace: unknown key"),
         (["--safety", "{tmp}/safety_range.toml"], "max_step_translation"),
         (["--safety", "{tmp}/missing.toml"], "does not exist"),
     ],

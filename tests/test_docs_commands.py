@@ -342,6 +342,8 @@ class Inputs:
         if argv[1:3] == ["stages", "check"]:
             name = Path(argv[3]).stem
             self._copy(self.dictionary(name if name in _tasks() else "stack"), cwd / argv[3])
+        if argv[1:3] == ["demos", "verify"] and not (cwd / argv[3]).exists():
+            self._copy(self.demos(task), cwd / argv[3])  # its folder is positional
         for option, make in wanted.items():
             value = _option(argv, option)
             if value is not None and not (cwd / value).exists():
@@ -450,6 +452,7 @@ def test_every_runnable_command_scales():
     for head in (
         ("evovla", "demos", "collect"),
         ("evovla", "demos", "stats"),
+        ("evovla", "demos", "verify"),
         ("evovla", "stages", "discover"),
         ("evovla", "stages", "check"),
         ("evovla", "stages", "recall"),

@@ -44,6 +44,7 @@ def test_cli_collect_with_relative_out_exits_0_and_loads(tmp_path, monkeypatch):
     root = tmp_path / "demos" / "stack"
     assert read_manifest(root).complete
     assert sorted(p.name for p in root.iterdir()) == [
+        "checksums.json",
         "eval_only",
         "evovla",
         "manifest.json",

@@ -185,7 +185,8 @@ def test_shipped_stack_evaluator_scores_own_segment(make, no_minilm):
     """On a demonstration it never saw, the shipped evaluator ranks each frame's own stage far
     above chance, and u_k > 0.7 on most frames of segment k (no MiniLM load needed)."""
     from evovla_sb3.envs.tasks.stack import StackEnv
-    from evovla_sb3.rewards.calibration import TextIndex, segment_labels
+    from evovla_sb3.rewards.calibration import TextIndex
+    from evovla_sb3.rewards.calibration_frames import segment_labels
 
     ev = load_default_evaluator("stack")
     dictionary = load_shipped_dictionary("stack")

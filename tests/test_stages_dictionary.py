@@ -173,7 +173,7 @@ def test_missing_file_names_file(tmp_path):
     path = tmp_path / "nowhere.json"
     with pytest.raises(StageDictionaryError) as info:
         load_dictionary(path)
-    assert str(path) in str(info.value) and "cannot be read" in str(info.value)
+    assert str(path) in str(info.value) and "does not exist" in str(info.value)
     assert info.value.field == "<file>"
 
 

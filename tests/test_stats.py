@@ -101,7 +101,7 @@ def test_load_stats_errors_name_file_and_key(tmp_path):
         load_stats(tmp_path / "missing.json")
     bad = tmp_path / "bad.json"
     bad.write_text("{not json")
-    with pytest.raises(StatsError, match="bad.json is not valid JSON"):
+    with pytest.raises(StatsError, match="bad.json: <json>: invalid JSON"):
         load_stats(bad)
     stats = compute_stats(_fake_demos(), task="stack")
     for drop, name in (("proprio", "'proprio'"), ("task", "'task'")):

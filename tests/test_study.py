@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import TINY_TRAIN
+from conftest import FAKE_TRAIN_HEAD, TINY_TRAIN
 from typer.testing import CliRunner
 
 from evovla_sb3.cli import app
@@ -33,21 +33,15 @@ from evovla_sb3.study.grid import config_hash
 REPO = Path(__file__).resolve().parents[1]
 T975 = {2: 4.302652729749462, 4: 2.7764451051977934}  # scipy.stats.t.ppf(0.975, df)
 
-FAKE_TRIAL = r'''
-"""A fake `evovla train`: the same flags, a report whose numbers depend on the config."""
-import argparse, importlib.util, json, os, sys, time
-from pathlib import Path
-
-p = argparse.ArgumentParser()
-for flag in ("--config", "--out", "--cache"):
-    p.add_argument(flag)
-p.add_argument("--json", action="store_true")
-p.add_argument("--resume", action="store_true")
-a = p.parse_args()
+FAKE_TRIAL = (
+    FAKE_TRAIN_HEAD
+    + r"""
+# A fake `evovla train`: a report whose numbers depend on the config
 cfg = json.loads(Path(a.config).read_text())
 out = Path(a.out)
 with open(os.environ["FAKE_LOG"], "a") as fh:  # one line per launch
-    fh.write(json.dumps({"out": a.out, "resume": a.resume, "cwd": os.getcwd(),
+    fh.write(json.dumps({"out": a.out, "resume": a.resume, "trust_pickle": a.trust_pickle,
+                         "cwd": os.getcwd(),
                          "package": importlib.util.find_spec("evovla_sb3").origin}) + "\n")
 bundle = out / "checkpoints" / "step_00000000"
 bundle.mkdir(parents=True, exist_ok=True)
@@ -70,7 +64,8 @@ report = {"final": ev(final), "bc_only": None if bc is None else ev(bc), "steps"
 (out / ".report.tmp").write_text(json.dumps(report))
 os.replace(out / ".report.tmp", out / "report.json")
 print(json.dumps({"final": report["final"]}))
-'''
+"""
+)
 
 
 @pytest.fixture(scope="module")
@@ -175,54 +170,21 @@ def test_grid_expands_methods_seeds_tasks(tmp_path):
 
 
 # ------------------------------------------------------------------------------ resume
-def test_killed_study_resumes_and_matches_an_uninterrupted_one(tmp_path, fake, clone):
-    command, log = fake
-    spec = write_spec(tmp_path / "s.json")
-    study_dir = tmp_path / "study-a"
-    env = {**os.environ, "FAKE_SLEEP": "0.6"}
-    argv = [sys.executable, "-m", "evovla_sb3.cli", "compare", str(spec), "--study-dir"]
-    argv += [str(study_dir), "--results", str(tmp_path / "results-a"), "--backend", "local"]
-    argv += ["--repo", str(clone), "--trial-command", " ".join(command)]
-    proc = subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    trials = study_dir / "trials" / "stack"
-    third = trials / "bc_ppo" / "seed1"  # the trial running when the runner dies (seed-major)
-    deadline = time.time() + 60
-    while time.time() < deadline:
-        done = [p for p in trials.glob("*/*/trial.json") if '"finished"' in p.read_text()]
-        if len(done) >= 2 and (third / "run" / "checkpoints" / "step_00000000").exists():
-            break
-        time.sleep(0.05)
-    else:
-        proc.kill()
-        pytest.fail(f"the runner did not finish 2 trials: {proc.communicate()[1].decode()}")
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    time.sleep(1.0)  # the killed runner's trial died with it (PR_SET_PDEATHSIG)
-    assert not (third / "run" / "report.json").exists()
-    assert json.loads((third / "trial.json").read_text())["status"] == "running"
-    assert len(launches(log)) == 3
+# (a killed study resumed: test_kill_safety.py)
+def test_a_pinned_worktree_whose_checkout_was_cut_short_is_checked_out_again(tmp_path, clone):
+    from evovla_sb3.study.runner import ensure_worktree
 
-    summary = study(tmp_path, spec, command, clone)
-    assert summary["failed"] == [] and summary["skipped"] == 2 and summary["resumed"] == 1
-    runs = launches(log)
-    assert len(runs) == 5  # the two finished trials ran once each
-    assert runs[3]["out"] == str(third / "run") and runs[3]["resume"]
-    assert not runs[4]["resume"]
-    again = study(tmp_path, spec, command, clone)  # nothing left to run
-    assert again["skipped"] == 4 and len(launches(log)) == 5
-    # continued elsewhere: a new study folder beside the results folder alone reruns nothing
-    elsewhere = study(tmp_path, spec, command, clone, tag="c", results="a")
-    assert elsewhere["skipped"] == 4 and elsewhere["failed"] == [] and len(launches(log)) == 5
-
-    straight = study(tmp_path, spec, command, clone, tag="b")
-    assert straight["started"] == 4
-    a, b = (tmp_path / f"results-{t}" / "results.json" for t in "ab")
-    assert a.read_bytes() == b.read_bytes()
-    assert (study_dir / "results.json").read_bytes() == a.read_bytes()
-    assert sorted(p.name for p in (tmp_path / "results-a" / "stack" / "evovla").iterdir()) == [
-        "seed0.json",
-        "seed1.json",
-    ]
+    sha = subprocess.run(
+        ["git", "-C", str(clone), "rev-parse", "HEAD"], capture_output=True, text=True, check=True
+    ).stdout.strip()
+    code = ensure_worktree(clone, tmp_path / "code", sha)
+    (code / "evovla_sb3" / "fileio.py").unlink()  # what a kill during the checkout leaves
+    gitdir = Path((code / ".git").read_text().split(":", 1)[1].strip())
+    (gitdir / "index").unlink()
+    assert ensure_worktree(clone, code, sha) == code
+    assert (code / "evovla_sb3" / "fileio.py").is_file()
+    status = ["git", "-C", str(code), "status", "--porcelain", "-uno"]
+    assert subprocess.run(status, capture_output=True, text=True, check=True).stdout == ""
 
 
 def test_changed_config_reruns_finished_trials_and_failures_exit_1(
@@ -270,6 +232,23 @@ def test_changed_config_reruns_finished_trials_and_failures_exit_1(
     assert line["failed"] == ["stack/bc_ppo/seed0"] and line["summary"]["stack"]["bc_ppo"]["n"] == 1
     record = json.loads((tmp_path / "study-a/trials/stack/bc_ppo/seed0/trial.json").read_text())
     assert record["status"] == "failed" and record["returncode"] == 3
+
+
+def test_trust_pickle_reaches_only_the_resumed_trials(tmp_path, fake, clone, monkeypatch):
+    """`compare --trust-pickle`: a trial resumed from its bundle gets `train --resume
+    --trust-pickle` (for bundles written before safe bundles); a fresh one does not."""
+    command, log = fake
+    spec = write_spec(tmp_path / "s.json", methods={"bc_ppo": {"baseline": "bc_ppo"}})
+    monkeypatch.setenv("FAKE_FAIL", "seed0")  # fails after writing its bundle
+    study(tmp_path, spec, command, clone)
+    monkeypatch.delenv("FAKE_FAIL")
+    second = study(tmp_path, spec, command, clone, trust_pickle=True)
+    assert second["failed"] == []
+    rerun = launches(log)[2:]
+    assert [(Path(r["out"]).parent.name, r["resume"], r["trust_pickle"]) for r in rerun] == [
+        ("seed0", True, True)
+    ]
+    assert not any(r["trust_pickle"] for r in launches(log)[:2])
 
 
 # ------------------------------------------------------------------------------ pinning

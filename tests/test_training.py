@@ -8,14 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch as th
-from conftest import legacy_copy, malicious_copy, tamper
+from conftest import legacy_copy, malicious_copy, save_tiny_bundle, tamper
 
-from evovla_sb3.algos import DualValuePPO
-from evovla_sb3.data.stats import load_task_stats
 from evovla_sb3.evaluation.statistics import paired_sign_test, wilson
-from evovla_sb3.policies import EvoVLAPolicy
-from evovla_sb3.rewards.compact import load_default_evaluator
-from evovla_sb3.stages.pipeline import load_shipped_dictionary
 from evovla_sb3.training.bundle import (
     BundleError,
     CorruptBundleError,
@@ -24,10 +19,14 @@ from evovla_sb3.training.bundle import (
     load_bundle,
     restore_rng,
     restore_shaping,
-    save_bundle,
     upgrade_bundle,
 )
-from evovla_sb3.training.checkpoints import check_compatible, latest_bundle, prune_bundles
+from evovla_sb3.training.checkpoints import (
+    check_compatible,
+    latest_bundle,
+    prune_bundles,
+    recover_partial,
+)
 from evovla_sb3.training.config import ConfigError, TrainConfig, config_from_dict, load_config
 from evovla_sb3.training.envs import make_venv, shaping_config_for, shaping_of
 from evovla_sb3.training.report import (
@@ -149,51 +148,14 @@ def test_sample_efficiency_is_censored_when_not_reached():
 
 
 # ------------------------------------------------------------------------------ bundles
-SMALL_POLICY = dict(backbone="cnn", chunk_size=8, features_dim=16, net_arch=dict(pi=[16], vf=[16]))
-
-
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     """A tiny DualValuePPO after one rollout on the real shaped env stack (32 px, 2 envs)."""
     threads = th.get_num_threads()
     th.set_num_threads(1)
-    cfg = config_from_dict(
-        {
-            "image_size": 32,
-            "n_envs": 2,
-            "max_episode_steps": 12,
-            "features_dim": 16,
-            "ppo": {"n_steps": 16, "batch_size": 16, "n_epochs": 1},
-        }
-    )
-    stats = load_task_stats("stack")
-    evaluator, dictionary = load_default_evaluator("stack"), load_shipped_dictionary("stack")
-    shaping_config = shaping_config_for(cfg)
-    venv = make_venv("stack", 2, 32, stats, shaping_config, evaluator, dictionary, 12)
-    model = DualValuePPO(
-        EvoVLAPolicy,
-        venv,
-        n_steps=16,
-        batch_size=16,
-        n_epochs=1,
-        seed=0,
-        policy_kwargs=SMALL_POLICY,
-    )
-    model.learn(32)
-    folder = save_bundle(
-        tmp_path_factory.mktemp("ckpt") / "step_00000032",
-        model=model,
-        config=cfg,
-        shaping_config=shaping_config,
-        dictionary=dictionary,
-        evaluator=evaluator,
-        stats=stats,
-        shaping=shaping_of(venv),
-        history=new_history(),
-        extra={"hr_stage_map": None},
-    )
-    yield cfg, model, venv, folder
-    venv.close()
+    run = save_tiny_bundle(tmp_path_factory.mktemp("ckpt") / "step_00000032")
+    yield run
+    run[2].close()
     th.set_num_threads(threads)
 
 
@@ -267,6 +229,33 @@ def test_latest_bundle_skips_incomplete_folders_and_prune_keeps_the_newest(train
         "step_00000064",
         "step_00000096",
     ]
+
+
+def test_recover_partial_settles_what_a_killed_bundle_commit_left(tmp_path):
+    import os
+
+    def bundle(name: str, complete: bool = True) -> None:
+        (tmp_path / name).mkdir()
+        if complete:
+            (tmp_path / name / "bundle.json").write_text("{}")
+
+    dead = 2**22 + 1  # above Linux's default pid_max: no such process
+    bundle(f".tmp-step_00000032-{dead}")  # killed between the renames: the new one goes in
+    bundle(f".old-step_00000032-{dead}")
+    bundle(f".old-step_00000016-{dead}")  # its replacement never became complete: back in
+    bundle(f".tmp-step_00000016-{dead}", complete=False)
+    bundle("step_00000008")  # replaced completely: the old copy goes
+    bundle(f".old-step_00000008-{dead}")
+    bundle(f".del-step_00000004-{dead}")  # pruning killed mid-deletion
+    bundle(f".tmp-step_00000064-{os.getppid()}")  # a live writer's: left alone
+    recover_partial(tmp_path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        f".tmp-step_00000064-{os.getppid()}",
+        "step_00000008",
+        "step_00000016",
+        "step_00000032",
+    ]
+    assert latest_bundle(tmp_path).name == "step_00000032"
 
 
 @pytest.fixture
@@ -498,7 +487,7 @@ def test_velocity_setting_compares_by_its_effect_in_bundle_shapes():
 @pytest.mark.parametrize("path", sorted((Path(__file__).parents[1] / "configs").glob("*.toml")))
 def test_shipped_configs_are_valid_train_configs(path):
     """The recipes in configs/ load as TrainConfigs (an unknown key or bad value fails here)."""
-    from evovla_sb3.configfile import read_mapping
+    from evovla_sb3.loading import read_mapping
 
     data = read_mapping(path, ValueError, "config file")
     config = config_from_dict(data)

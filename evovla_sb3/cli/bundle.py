@@ -4,7 +4,6 @@ unpickling; ``--trust-pickle`` (the shared option of ``eval``, ``deploy`` and ``
 
 from __future__ import annotations
 
-import contextlib
 import json
 import warnings
 from pathlib import Path
@@ -12,6 +11,8 @@ from typing import Annotated
 
 import typer
 from rich.console import Console
+
+from evovla_sb3.cli.output import warning_lines
 
 app = typer.Typer(
     help="Checkpoint bundles: upgrade old ones to the safe format.", no_args_is_help=True
@@ -24,30 +25,12 @@ TRUST_PICKLE_HELP = (
 )
 
 
-@contextlib.contextmanager
 def trust_warnings(console: Console):
     """Show :class:`~evovla_sb3.training.bundle.UnsafeBundleWarning` as one ``warning:`` line
     on ``console`` (once per message)."""
     from evovla_sb3.training.bundle import UnsafeBundleWarning
 
-    shown: set[str] = set()
-    previous = warnings.showwarning
-
-    def show(message, category, *args, **kwargs):
-        if not issubclass(category, UnsafeBundleWarning):
-            return previous(message, category, *args, **kwargs)
-        if str(message) not in shown:
-            shown.add(str(message))
-            console.print(f"warning: {message}", markup=False, highlight=False, soft_wrap=True)
-        return None
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("always", UnsafeBundleWarning)
-        warnings.showwarning = show
-        try:
-            yield
-        finally:
-            warnings.showwarning = previous
+    return warning_lines(console, UnsafeBundleWarning)
 
 
 def _bundles_in(path: Path) -> list[Path]:

@@ -13,6 +13,9 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from evovla_sb3.cli.demos import SKIP_CORRUPT_HELP
+from evovla_sb3.cli.output import warning_lines
+from evovla_sb3.data.demos import DemosWarning
 from evovla_sb3.envs import TASKS
 from evovla_sb3.errors import EvoVLAError
 
@@ -61,6 +64,11 @@ def validate_inputs(task: str, demos: Path, dictionary_file: Path, out: Path):
             f"--out {out} is a folder; pass a file path such as {out}/{task}.pt"
         )
     return manifest, dictionary
+
+
+def partial_path(out: Path) -> Path:
+    """Where calibration commits its state after each epoch while ``out`` is being made."""
+    return out.with_name(out.name + ".partial")
 
 
 def _table(report: dict) -> Table:
@@ -122,6 +130,7 @@ def calibrate_command(
             "`demos collect --env ID --policy evovla_sb3.data.env_demos:uniform_random`)."
         ),
     ] = None,
+    skip_corrupt: Annotated[bool, typer.Option("--skip-corrupt", help=SKIP_CORRUPT_HELP)] = False,
 ) -> None:
     """Train the compact evaluator on DEMOS labelled by DICTIONARY's discovered segmentation.
 
@@ -131,8 +140,13 @@ def calibrate_command(
     A folder of any gym env (`evovla demos collect --env`) needs no --task: its frames are
     segmented by the dictionary's pose events, and no near misses are rendered (docs/any_env.md).
 
+    The training state is committed to CKPT.partial after every epoch: rerunning the same
+    command after a kill continues after the last committed epoch (the file is removed once the
+    checkpoint is written).
+
     Exit 0 when the checkpoint is written, 2 on bad input (missing folder or dictionary, task
-    mismatch, dictionary without one event label per stage).
+    mismatch, dictionary without one event label per stage, demonstrations that differ from
+    their checksums without --skip-corrupt).
     """
     from evovla_sb3.data.demos import DemosError, load_demos, read_manifest
     from evovla_sb3.rewards.calibration import CalibrationConfig, calibrate
@@ -147,24 +161,27 @@ def calibrate_command(
     except (DemosError, StageDictionaryError, CalibrateInputError) as err:
         raise _fail(console, err) from err
     config = CalibrationConfig(epochs=epochs or 12, seed=seed, hard_negatives=hard_negatives)
+    partial = partial_path(out)  # the epochs committed so far: a killed run's rerun continues
     columns = (
         TextColumn("{task.description}"),
         BarColumn(),
         MofNCompleteColumn(),
         TimeElapsedColumn(),
     )
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", category=UserWarning, module=r"minari(\.|$)")
-        if manifest.kind == "env":
-            from evovla_sb3.data.env_demos import load_env_demos
+    try:
+        with warnings.catch_warnings(), warning_lines(console, DemosWarning):
+            warnings.filterwarnings("ignore", category=UserWarning, module=r"minari(\.|$)")
+            if manifest.kind == "env":
+                from evovla_sb3.data.env_demos import load_env_demos
 
-            loaded = load_env_demos(demos)
-            try:
-                negative = load_env_demos(negatives, manifest.task) if negatives else []
-            except DemosError as err:
-                raise _fail(console, err) from err
-        else:
-            loaded = load_demos(demos)
+                loaded = load_env_demos(demos, skip_corrupt=skip_corrupt)
+                negative = (
+                    load_env_demos(negatives, manifest.task, skip_corrupt) if negatives else []
+                )
+            else:
+                loaded = load_demos(demos, skip_corrupt)
+    except DemosError as err:
+        raise _fail(console, err) from err
     with Progress(*columns, console=console) as progress:
         if manifest.kind == "env":
             from evovla_sb3.rewards.env_calibration import MIN_OPTIMIZER_STEPS, calibrate_env
@@ -172,7 +189,7 @@ def calibrate_command(
             try:
                 floor = MIN_OPTIMIZER_STEPS if epochs is None else 0  # given epochs are kept
                 evaluator, report = calibrate_env(
-                    loaded, stage_dict, config, progress, floor, negative
+                    loaded, stage_dict, config, progress, floor, negative, partial
                 )
             except ValueError as err:
                 raise _fail(console, err) from err
@@ -184,10 +201,19 @@ def calibrate_command(
                 config,
                 image_size=manifest.image_size,
                 progress=progress,
+                epoch_state=partial,
             )
     evaluator.metadata["demos_dir"] = str(demos)
     evaluator.metadata["dataset_id"] = manifest.dataset_id
     evaluator.save(out)
+    partial.unlink(missing_ok=True)  # after the checkpoint's commit: a kill between redoes none
+    if report["resumed_at_epoch"]:
+        console.print(
+            f"continued from {partial}: {report['resumed_at_epoch']} epoch(s) were committed "
+            "by an interrupted run",
+            markup=False,
+            highlight=False,
+        )
     console.print(_table(report))
     console.print(f"wrote {out}", markup=False, highlight=False)
     if json_out:
@@ -201,6 +227,7 @@ def calibrate_command(
             "epochs": report["config"]["epochs"],
             "seed": seed,
             "seconds": report["seconds"],
+            "resumed_at_epoch": report["resumed_at_epoch"],
             **report["heldout"],
         }
         typer.echo(json.dumps(result))

@@ -11,6 +11,8 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from evovla_sb3.cli.bundle import TRUST_PICKLE_HELP
+
 
 class Backend(str, Enum):
     ray = "ray"
@@ -86,6 +88,9 @@ def compare_command(
     trial_command: Annotated[
         str | None, typer.Option(hidden=True, help="Replaces 'python -m evovla_sb3.cli train'.")
     ] = None,
+    trust_pickle: Annotated[
+        bool, typer.Option("--trust-pickle", help=f"Resumed trials: {TRUST_PICKLE_HELP}")
+    ] = False,
     json_out: Annotated[
         bool, typer.Option("--json", help="Print one JSON line with the summary last.")
     ] = False,
@@ -131,6 +136,7 @@ def compare_command(
                 cache=cache,
                 reference=reference,
                 trial_command=shlex.split(trial_command) if trial_command else None,
+                trust_pickle=trust_pickle,
                 console=console,
             )
     except EvoVLAError as err:

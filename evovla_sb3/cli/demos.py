@@ -1,4 +1,4 @@
-"""``evovla demos``: collect scripted-expert demonstrations, compute their normalization stats."""
+"""``evovla demos``: collect demonstrations, compute their normalization stats, verify them."""
 
 from __future__ import annotations
 
@@ -13,22 +13,28 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from evovla_sb3.data.demos import PACINGS, DemosError
+from evovla_sb3.cli.output import warning_lines
+from evovla_sb3.data.demos import PACINGS, DemosError, DemosWarning
 from evovla_sb3.envs import TASKS
 from evovla_sb3.errors import UnknownTaskError
 
 TaskName = Enum("TaskName", {name: name for name in TASKS}, type=str)
 PacingName = Enum("PacingName", {name: name for name in PACINGS}, type=str)
 
-app = typer.Typer(
-    help="Demonstrations: collect them with the scripted expert, compute normalization stats.",
-    no_args_is_help=True,
+HELP = "Demonstrations: collect them, compute normalization stats, verify their checksums."
+#: the option of every command that reads demonstrations for stats, discovery, calibration or
+#: training
+SKIP_CORRUPT_HELP = (
+    "Use the intact episodes of a folder whose files differ from their checksums (a warning "
+    "names the skipped ones) instead of stopping (exit 2)."
 )
+
+app = typer.Typer(help=HELP, no_args_is_help=True)
 
 
 @app.callback()
 def _group() -> None:
-    """Demonstrations: collect them with the scripted expert, compute normalization stats."""
+    """Demonstrations: collect them, compute normalization stats, verify their checksums."""
 
 
 def _size_mb(root: Path) -> float:
@@ -193,21 +199,134 @@ def stats_command(
     json_out: Annotated[
         bool, typer.Option("--json", help="Print the stats as one JSON line last on stdout.")
     ] = False,
+    skip_corrupt: Annotated[bool, typer.Option("--skip-corrupt", help=SKIP_CORRUPT_HELP)] = False,
 ) -> None:
     """Compute task-aligned normalization stats (q01, q99, mean, std) of actions and proprio.
 
     Writes DEMOS/stats.json and prints a per-dimension table to stderr.
 
-    Exit 2 when DEMOS is not a complete demonstration folder.
+    Exit 2 when DEMOS is not a complete demonstration folder, or its files differ from their
+    checksums (without --skip-corrupt).
     """
     from evovla_sb3.data.stats import STATS_FILE, StatsError, compute_folder_stats
 
     console = Console(stderr=True)
     try:
-        stats = compute_folder_stats(demos)
+        with warning_lines(console, DemosWarning):
+            stats = compute_folder_stats(demos, skip_corrupt=skip_corrupt)
     except (DemosError, UnknownTaskError, StatsError) as err:
         raise _fail(console, err) from err
     console.print(_stats_table(stats))
     console.print(f"wrote {demos / STATS_FILE}", markup=False, highlight=False)
     if json_out:
         typer.echo(json.dumps(stats))
+
+
+_MARK = {"ok": "ok", "not checksummed": "--"}
+
+
+@app.command("verify")
+def verify_command(
+    demos: Annotated[
+        Path, typer.Argument(help="Demonstration folder (from `evovla demos collect`).")
+    ],
+    write: Annotated[
+        bool,
+        typer.Option(
+            "--write",
+            help="For a folder written before checksums: record its present files and "
+            "episodes in DEMOS/checksums.json (after reading every episode once).",
+        ),
+    ] = False,
+    json_out: Annotated[
+        bool, typer.Option("--json", help="Print one JSON line with the findings on stdout.")
+    ] = False,
+) -> None:
+    """Check every file of DEMOS against its checksums.json (written at collection), and when
+    the HDF5 file differs, each episode in it (in a child process): which ones are corrupted.
+
+    One line per file and per episode on stdout (on stderr with --json). Exit 0 when
+    everything matches, 1 when a file or episode differs, 2 when DEMOS cannot be verified
+    (missing, unfinished, no or unreadable checksums.json).
+    """
+    from evovla_sb3.data.checksums import CHECKSUMS, verify_folder
+
+    console = Console(stderr=True, highlight=False, soft_wrap=True)
+    if write:
+        _write_checksums(console, demos, json_out)
+        return
+    try:
+        report = verify_folder(demos)
+    except DemosError as err:
+        raise _fail(console, err) from err
+
+    def line(text: str) -> None:
+        if json_out:
+            console.print(text, markup=False)
+        else:
+            typer.echo(text)
+
+    for finding in report.files:
+        detail = f" ({finding.detail})" if finding.detail else ""
+        line(f"{_MARK.get(finding.status, finding.status.upper())}  {finding.name}{detail}")
+    implied = "" if report.episodes_checked else " (the file matches its checksum)"
+    for finding in report.episodes:
+        detail = f" ({finding.detail})" if finding.detail else implied
+        line(f"{_MARK.get(finding.status, finding.status.upper())}  episode {finding.name}{detail}")
+    for note in report.notes:
+        console.print(f"note: {note}", markup=False)
+    problems = report.problems
+    bad = report.corrupt_episodes
+    if problems:
+        files = [f for f in report.files if f.problem]
+        console.print(
+            f"{demos}: {len(files)} file(s) and {len(bad)} of {len(report.episodes)} episode(s) "
+            f"differ from {CHECKSUMS}"
+            + (f": corrupted episodes {', '.join(map(str, bad))}" if bad else ""),
+            markup=False,
+        )
+    else:
+        console.print(
+            f"{demos}: clean ({len(report.files)} files, {len(report.episodes)} episodes)",
+            markup=False,
+        )
+    if json_out:
+        typer.echo(json.dumps(report.to_json()))
+    if problems:
+        raise typer.Exit(1)
+
+
+def _write_checksums(console: Console, demos: Path, json_out: bool) -> None:
+    """``verify --write``: checksums for a complete folder that has none (every episode is read
+    once, in a child process, first)."""
+    from evovla_sb3.data.checksums import (
+        CHECKSUMS,
+        episode_digests_isolated,
+        hdf5_file,
+        read_checksums,
+        write_checksums,
+    )
+    from evovla_sb3.data.demos import CorruptDemosError, read_manifest
+
+    try:
+        manifest = read_manifest(demos)
+        if read_checksums(demos) is not None:
+            raise DemosError(
+                f"{demos} already carries {CHECKSUMS}; verify it with `evovla demos verify "
+                f"{demos}` (--write records checksums only for a folder written before them)"
+            )
+        path = hdf5_file(demos, manifest)
+        found = episode_digests_isolated(path) if path.is_file() else {"error": "it is missing"}
+        problem = found["error"] or next(iter(found["errors"].items()), None)
+        if problem:
+            raise CorruptDemosError(
+                f"{path} cannot be read ({problem}); checksums would record a damaged folder: "
+                f"delete {demos} and collect it again",
+                path,
+            )
+        written = write_checksums(demos, manifest)
+    except DemosError as err:
+        raise _fail(console, err) from err
+    console.print(f"wrote {written}", markup=False, highlight=False)
+    if json_out:
+        typer.echo(json.dumps({"demos": str(demos), "written": str(written)}))

@@ -11,6 +11,9 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from evovla_sb3.cli.demos import SKIP_CORRUPT_HELP
+from evovla_sb3.cli.output import warning_lines
+from evovla_sb3.data.demos import DemosWarning
 from evovla_sb3.envs import TASKS
 from evovla_sb3.errors import EvoVLAError
 from evovla_sb3.stages.dictionary import StageDictionaryError, load_dictionary
@@ -113,6 +116,7 @@ def discover_command(
         TaskName | None,
         typer.Option(help="Discoverse-L task of the demonstrations (not for --env folders)."),
     ] = None,
+    skip_corrupt: Annotated[bool, typer.Option("--skip-corrupt", help=SKIP_CORRUPT_HELP)] = False,
 ) -> None:
     """Discover the stage dictionary from the demonstrations in DEMOS and QC it.
 
@@ -120,14 +124,18 @@ def discover_command(
     --env`) needs none: its stages come from the recorded poses (offline backend only).
 
     Exit 0 when the written dictionary is QC-clean, 1 when it has QC problems (listed on stderr),
-    2 on bad input (missing folder, wrong task, no API key for gemini).
+    2 on bad input (missing folder, wrong task, no API key for gemini, files that differ from
+    their checksums without --skip-corrupt).
     """
     console = Console(stderr=True, highlight=False, soft_wrap=True)
     try:
-        if task is None:
-            dictionary = discover_env_folder(demos, backend.value)
-        else:
-            dictionary = discover_folder(task.value, demos, backend.value, num_videos)
+        with warning_lines(console, DemosWarning):
+            if task is None:
+                dictionary = discover_env_folder(demos, backend.value, skip_corrupt)
+            else:
+                dictionary = discover_folder(
+                    task.value, demos, backend.value, num_videos, skip_corrupt=skip_corrupt
+                )
     except (EvoVLAError, ValueError) as err:
         _fail(console, err)
     dictionary.save(out)
@@ -163,6 +171,7 @@ def recall_command(
     json_out: Annotated[
         bool, typer.Option("--json", help="Print one JSON line on stdout.")
     ] = False,
+    skip_corrupt: Annotated[bool, typer.Option("--skip-corrupt", help=SKIP_CORRUPT_HELP)] = False,
 ) -> None:
     """Recall and precision of DICTIONARY's stages against the ground truth of DEMOS.
 
@@ -171,7 +180,8 @@ def recall_command(
     """
     console = Console(stderr=True, highlight=False, soft_wrap=True)
     try:
-        result = recall_folder(task.value, dictionary, demos)
+        with warning_lines(console, DemosWarning):
+            result = recall_folder(task.value, dictionary, demos, skip_corrupt)
     except (EvoVLAError, ValueError) as err:
         _fail(console, err)
     table = Table(title=f"stage recall: {task.value}")

@@ -13,6 +13,9 @@ from rich.console import Console
 from rich.table import Table
 
 from evovla_sb3.cli.bundle import TRUST_PICKLE_HELP, trust_warnings
+from evovla_sb3.cli.demos import SKIP_CORRUPT_HELP
+from evovla_sb3.cli.output import warning_lines
+from evovla_sb3.data.demos import DemosWarning
 from evovla_sb3.envs import TASKS
 from evovla_sb3.errors import EvoVLAError
 from evovla_sb3.training.config import (
@@ -35,6 +38,7 @@ def build_config(
     baseline: str | None,
     ablations: list[str] | None,
     overrides: list[str] | None = None,
+    skip_corrupt: bool = False,
 ) -> TrainConfig:
     """The run's config: the file's (or the defaults), then the flags, then each ``--set
     KEY=VALUE`` on top, all validated together."""
@@ -47,6 +51,7 @@ def build_config(
         "seed": seed,
         "baseline": baseline,
         "ablations": list(ablations) if ablations else None,
+        "skip_corrupt": True if skip_corrupt else None,
     }
     data.update({k: v for k, v in flags.items() if v is not None})
     sources = [str(config_file)] if config_file is not None else []
@@ -168,22 +173,36 @@ def train_command(
             help="With --env: add the EvoVLA shaping (default: when both files are given).",
         ),
     ] = None,
+    skip_corrupt: Annotated[
+        bool,
+        typer.Option(
+            "--skip-corrupt",
+            help=f"{SKIP_CORRUPT_HELP} Sets the config's skip_corrupt (demos_dir or the cache).",
+        ),
+    ] = False,
 ) -> None:
     """Train a policy: demos, stage dictionary, evaluator (cached), BC warm start, PPO, report.
 
     With no arguments it runs the embedded main job (TrainConfig defaults: Stack, ~30
     CPU-minutes on 2 cores). Exit 0 when the report is written, 2 on bad input (unknown config key,
     out-of-range value, a --resume checkpoint of another task or policy shape, or one that
-    would need unpickling without --trust-pickle, a missing demos folder), checked before any
-    work.
+    would need unpickling without --trust-pickle, a missing demos folder or one whose files differ
+    from their checksums without --skip-corrupt), checked before any work.
     """
     if env is not None:
         from evovla_sb3.cli.train_env import build_env_config, run_env_training
 
-        if task is not None or baseline is not None or ablation or resume or track != "none":
+        if (
+            task is not None
+            or baseline is not None
+            or ablation
+            or resume
+            or track != "none"
+            or skip_corrupt
+        ):
             raise typer.BadParameter(
-                "--task, --baseline, --ablation, --resume and --track are for the built-in "
-                "tasks; with --env give --dictionary, --evaluator, --set",
+                "--task, --baseline, --ablation, --resume, --track and --skip-corrupt are for "
+                "the built-in tasks; with --env give --dictionary, --evaluator, --set",
                 param_hint="--env",
             )
         try:
@@ -217,18 +236,19 @@ def train_command(
             None if baseline is None else baseline.value,
             ablation,
             overrides,
+            skip_corrupt=skip_corrupt,
         )
         if print_config:
             typer.echo(json.dumps(cfg.to_dict(), indent=1))
             raise typer.Exit(0)
-        with trust_warnings(console):
+        with trust_warnings(console), warning_lines(console, DemosWarning):
             validate_run(cfg, out, resume, trust_pickle=trust_pickle)  # all, before any work
         check_tracker(track)  # a missing [track] extra
     except EvoVLAError as err:
         console.print(f"error: {err}", markup=False, highlight=False, soft_wrap=True)
         raise typer.Exit(2) from err
     try:
-        with tracking(track, cfg, out) as tracker:
+        with tracking(track, cfg, out) as tracker, warning_lines(console, DemosWarning):
             with warnings.catch_warnings():  # shown once, by validate_run
                 warnings.simplefilter("ignore", UnsafeBundleWarning)
                 report = run_training(cfg, out, cache, resume, console, trust_pickle=trust_pickle)

@@ -25,7 +25,7 @@ def build_env_config(
     overrides: list[str] | None,
 ):
     """The any-env run's config: the file's (or the defaults), the flags, then ``--set``."""
-    from evovla_sb3.configfile import read_mapping
+    from evovla_sb3.loading import read_mapping
     from evovla_sb3.settings import ConfigError
     from evovla_sb3.training.env_training import EnvTrainConfig
 

@@ -6,7 +6,8 @@ is what makes resuming exact: every episode is staged in ``.staging/`` and commi
 atomic directory rename into ``.episodes/``; a killed run leaves every committed episode in
 place, and a rerun of the same command skips them and collects the rest. When all are committed,
 the Minari dataset is built in ``.build/`` and moved into place, videos and ground truth are
-copied out, the manifest is marked complete, and the staging folders are removed. A crash during
+copied out, the folder's checksums are written (:mod:`evovla_sb3.data.checksums`), the manifest
+is marked complete, and the staging folders are removed. A crash during
 that final step is repaired by the next rerun, which redoes it from ``.episodes/``.
 """
 
@@ -24,6 +25,7 @@ import numpy as np
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+from evovla_sb3.data.checksums import write_checksums
 from evovla_sb3.data.demos import (
     CAMERAS,
     EVAL_ONLY,
@@ -212,7 +214,14 @@ def _build(root: Path, manifest: Manifest, stage_names: list[str], description: 
             shutil.copyfile(src / f"{camera}.mp4", root / VIDEOS / f"episode_{i:04d}_{camera}.mp4")
         shutil.copyfile(src / "eval_only.npz", root / EVAL_ONLY / f"episode_{i:04d}.npz")
     (root / EVAL_ONLY / "stages.json").write_text(json.dumps(stage_names, indent=1) + "\n")
-    Manifest(**{**manifest.request(), "complete": True}).write(root)
+    complete = Manifest(**{**manifest.request(), "complete": True})
+    write_checksums(root, complete, complete.text())  # before the folder reads as complete
+    complete.write(root)
+    _remove_staging(root)
+
+
+def _remove_staging(root: Path) -> None:
+    """Delete the staging folders (a complete collection needs them no more)."""
     for sub in (EPISODES_DIR, STAGING_DIR, BUILD_DIR):
         shutil.rmtree(root / sub, ignore_errors=True)
 
@@ -297,6 +306,7 @@ def _collect(root: Path, request: Manifest, console: Console, scene_edits: tuple
             f"{diff}{hint}; choose another --out or delete the folder"
         )
     if existing is not None and existing.complete:
+        _remove_staging(root)  # left by a kill right after the manifest was marked complete
         console.print(f"{root}: complete ({episodes} episodes), nothing to do")
         return existing
     root.mkdir(parents=True, exist_ok=True)

@@ -11,77 +11,68 @@ Minari dataset root::
       videos/episode_0000_third_person.mp4, episode_0000_wrist.mp4, ...
       eval_only/stages.json          ground-truth stage names       } evaluation only: nothing
       eval_only/episode_0000.npz     stage_gt, stage_complete       } that trains reads these
+      checksums.json                 SHA-256 of every file above and of each episode's data
+                                     in the HDF5 file (:mod:`evovla_sb3.data.checksums`)
       stats.json                     written by ``evovla demos stats``
 
 :func:`load_demos` reads only the Minari dataset; :func:`load_ground_truth` reads only
 ``eval_only/`` and is for evaluation code (recall, hallucination rate). Deleting ``eval_only/``
-changes nothing that discovery, calibration, BC or training produce.
+changes nothing that discovery, calibration, BC or training produce. Both check the files they
+read against ``checksums.json`` first (the HDF5 file before h5py opens it): a corrupted folder
+is a :class:`CorruptDemosError` naming the file, the episodes and the fix, or with
+``skip_corrupt=True`` a warning and the intact episodes.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
-import json
 from collections.abc import Iterator
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from evovla_sb3.data.layout import (
+    CAMERAS,
+    EVAL_ONLY,
+    MANIFEST,
+    PACINGS,
+    VIDEOS,
+    CorruptDemosError,
+    DemosError,
+    DemosWarning,
+    Manifest,
+    dataset_path,
+    read_manifest,
+)
 from evovla_sb3.errors import EvoVLAError
-from evovla_sb3.fileio import atomic_write_text
+from evovla_sb3.loading import InputFileError, read_json
 
-MANIFEST = "manifest.json"
-EVAL_ONLY = "eval_only"
-VIDEOS = "videos"
-CAMERAS = ("third_person", "wrist")
-PACINGS = ("fixed", "random")
-
-
-class DemosError(EvoVLAError, ValueError):
-    """A demonstration folder that is missing, incomplete or does not match the request."""
-
-
-@dataclass(frozen=True)
-class Manifest:
-    """What a demonstration folder holds; written when a collection starts and when it ends."""
-
-    task: str
-    episodes: int
-    seed: int
-    pacing: str
-    image_size: int
-    dataset_id: str
-    #: fingerprint of the simulator code that produced the episodes (:func:`envs_fingerprint`)
-    envs_version: str = ""
-    #: the scene edits the episodes were rendered with (e.g. a robot's AprilTags), as written
-    scene: str = ""
-    #: ``"task"`` (a built-in task's scripted expert) or ``"env"`` (any gymnasium env, written by
-    #: :func:`evovla_sb3.data.env_demos.collect_env_demos`: ``task`` is then the env id and
-    #: ``pacing`` the policy's name)
-    kind: str = "task"
-    complete: bool = False
-
-    def request(self) -> dict:
-        """The fields that define the collection (everything but its progress)."""
-        data = asdict(self)
-        data.pop("complete")
-        return data
-
-    def write(self, root: Path) -> None:
-        atomic_write_text(root / MANIFEST, json.dumps(asdict(self), indent=2) + "\n")
-
-    @classmethod
-    def read(cls, root: Path) -> Manifest | None:
-        path = Path(root) / MANIFEST
-        if not path.exists():
-            return None
-        try:
-            return cls(**json.loads(path.read_text()))
-        except (json.JSONDecodeError, TypeError) as err:
-            raise DemosError(
-                f"{path} is not a valid manifest ({err}); delete the folder and collect again"
-            ) from err
+__all__ = [
+    "CAMERAS",
+    "EVAL_ONLY",
+    "MANIFEST",
+    "PACINGS",
+    "VIDEOS",
+    "CorruptDemosError",
+    "Demo",
+    "DemosError",
+    "DemosWarning",
+    "GroundTruth",
+    "Manifest",
+    "dataset_id",
+    "dataset_path",
+    "envs_fingerprint",
+    "iter_demos",
+    "load_demos",
+    "load_ground_truth",
+    "open_dataset",
+    "read_errors",
+    "read_manifest",
+    "sources_fingerprint",
+    "video_path",
+]
 
 
 def envs_fingerprint() -> str:
@@ -160,42 +151,51 @@ class GroundTruth:
         return ends
 
 
-def read_manifest(root: str | Path) -> Manifest:
-    """The manifest of a complete demonstration folder, or a :class:`DemosError` saying why not."""
-    root = Path(root)
-    if not root.is_dir():
-        raise DemosError(
-            f"demonstration folder {root} does not exist; create it with "
-            "`evovla demos collect --task T --out DIR`"
-        )
-    manifest = Manifest.read(root)
-    if manifest is None:
-        raise DemosError(
-            f"{root} holds no {MANIFEST}: it is not a demonstration folder "
-            "(create one with `evovla demos collect`)"
-        )
-    if not manifest.complete:
-        raise DemosError(
-            f"{root} is an unfinished collection; rerun the same "
-            "`evovla demos collect` command to finish it"
-        )
-    return manifest
+def open_dataset(root: str | Path, manifest: Manifest, skip_corrupt: bool = False):
+    """The folder's Minari dataset and the episode indices to read, once its files match their
+    checksums (:func:`evovla_sb3.data.checksums.check_dataset`: the HDF5 file is hashed before
+    h5py opens it). The one opener of a folder's dataset: the tasks' and the envs' loaders.
 
-
-def dataset_path(root: str | Path, manifest: Manifest) -> Path:
-    """The absolute folder of the Minari dataset in the demonstration folder ``root``.
-
-    Absolute whatever ``root`` is: minari 0.5.3 repeats a relative dataset folder when it sizes
-    the dataset (``get_size`` joins the folder with its own glob results), so every path handed
-    to Minari goes through here or through ``collect._minari_root``.
+    Raises :class:`CorruptDemosError` (file, episodes, fix) when they do not, unless
+    ``skip_corrupt``: then the corrupted episodes are left out with a :class:`DemosWarning`.
     """
-    return Path(root).expanduser().resolve() / manifest.dataset_id
-
-
-def iter_demos(root: str | Path) -> Iterator[Demo]:
-    """Yield the demonstrations of a folder in order (training view: no ground truth)."""
     import minari  # heavy import, only when demos are read
 
+    from evovla_sb3.data.checksums import check_dataset
+
+    indices = check_dataset(root, manifest, skip_corrupt)
+    folder = dataset_path(root, manifest) / "data"
+    with read_errors(root, folder):
+        dataset = minari.MinariDataset(folder)
+        if indices is None:
+            indices = [int(i) for i in dataset.episode_indices]
+    return dataset, indices
+
+
+@contextlib.contextmanager
+def read_errors(root: str | Path, folder: Path):
+    """Any failure of Minari or h5py reading ``folder`` (a file or folder of the demonstration
+    folder ``root``) becomes one :class:`CorruptDemosError` (a folder without checksums, or
+    damage the checksums cannot see)."""
+    try:
+        yield
+    except EvoVLAError:
+        raise
+    except Exception as err:  # h5py, PIL and Minari fail in many ways on a damaged file
+        detail = " ".join(f"{type(err).__name__}: {err}".split())[:300]
+        raise CorruptDemosError(
+            f"{folder} cannot be read ({detail}): the demonstration folder {root} is damaged; "
+            "delete it and collect it again",
+            folder,
+        ) from err
+
+
+def iter_demos(root: str | Path, skip_corrupt: bool = False) -> Iterator[Demo]:
+    """Yield the demonstrations of a folder in order (training view: no ground truth).
+
+    The folder's files are checked against its checksums first (:func:`open_dataset`);
+    ``skip_corrupt``: leave corrupted episodes out (with a warning) instead of raising.
+    """
     manifest = read_manifest(root)
     if manifest.kind != "task":
         raise DemosError(
@@ -203,27 +203,43 @@ def iter_demos(root: str | Path) -> Iterator[Demo]:
             "--env`), not of a built-in task; this command reads a task's folder (an env's "
             "reads with evovla_sb3.data.env_demos.load_env_demos)"
         )
-    dataset = minari.MinariDataset(dataset_path(root, manifest) / "data")
-    seeds = [m.get("seed") for m in dataset.storage.get_episode_metadata(dataset.episode_indices)]
-    for episode, seed in zip(dataset.iterate_episodes(), seeds, strict=True):
-        yield Demo(
-            index=int(episode.id),
-            seed=int(seed),
-            observations={k: np.asarray(v) for k, v in episode.observations.items()},
-            actions=np.asarray(episode.actions),
-            rewards=np.asarray(episode.rewards),
-            terminations=np.asarray(episode.terminations),
-            truncations=np.asarray(episode.truncations),
-        )
+    from evovla_sb3.data.checksums import hdf5_file
+
+    dataset, indices = open_dataset(root, manifest, skip_corrupt)
+    folder = hdf5_file(root, manifest)  # what the errors name: the episodes are read from it
+    with read_errors(root, folder):
+        seeds = [m.get("seed") for m in dataset.storage.get_episode_metadata(indices)]
+        episodes = dataset.iterate_episodes(indices)
+    for seed in seeds:
+        with read_errors(root, folder):
+            episode = next(episodes)
+            demo = Demo(
+                index=int(episode.id),
+                seed=int(seed),
+                observations={k: np.asarray(v) for k, v in episode.observations.items()},
+                actions=np.asarray(episode.actions),
+                rewards=np.asarray(episode.rewards),
+                terminations=np.asarray(episode.terminations),
+                truncations=np.asarray(episode.truncations),
+            )
+        yield demo
 
 
-def load_demos(root: str | Path) -> list[Demo]:
-    """All demonstrations of a folder (training view: no ground truth)."""
-    return list(iter_demos(root))
+def load_demos(root: str | Path, skip_corrupt: bool = False) -> list[Demo]:
+    """All demonstrations of a folder (training view: no ground truth); ``skip_corrupt``:
+    all intact ones (:func:`iter_demos`)."""
+    return list(iter_demos(root, skip_corrupt))
 
 
-def load_ground_truth(root: str | Path) -> list[GroundTruth]:
-    """Evaluation-only stage data of every demonstration; never call this from training code."""
+def load_ground_truth(root: str | Path, indices=None) -> list[GroundTruth]:
+    """Evaluation-only stage data of every demonstration (of those in ``indices``, e.g. the
+    demos that loaded with ``skip_corrupt``); never call this from training code.
+
+    The files are checked against the folder's checksums first: a corrupted one is a
+    :class:`CorruptDemosError`.
+    """
+    from evovla_sb3.data.checksums import check_files
+
     manifest = read_manifest(root)
     folder = Path(root) / EVAL_ONLY
     names_file = folder / "stages.json"
@@ -232,11 +248,20 @@ def load_ground_truth(root: str | Path) -> list[GroundTruth]:
             f"{folder} holds no ground truth (stages.json is missing); it is needed "
             "only for evaluation: recollect the demos to restore it"
         )
-    names = json.loads(names_file.read_text())
+    indices = range(manifest.episodes) if indices is None else [int(i) for i in indices]
+    files = [names_file] + [folder / f"episode_{i:04d}.npz" for i in indices]
+    check_files(root, files)
+    try:
+        names = read_json(names_file)
+        if not (isinstance(names, list) and all(isinstance(n, str) for n in names)):
+            raise InputFileError(names_file, "<json>", "must be a list of stage names")
+    except InputFileError as err:
+        raise DemosError(f"{err}; recollect the demos to restore the ground truth") from err
     out = []
-    for i in range(manifest.episodes):
-        with np.load(folder / f"episode_{i:04d}.npz") as data:
-            out.append(GroundTruth(i, names, data["stage_gt"]))
+    with read_errors(root, folder):
+        for i in indices:
+            with np.load(folder / f"episode_{i:04d}.npz") as data:
+                out.append(GroundTruth(i, names, data["stage_gt"]))
     return out
 
 

@@ -16,6 +16,7 @@ Ground-truth stages are not recorded (the Hallucination Rate reads them from the
 
     DIR/manifest.json              kind "env", the env id, episodes, seed, policy, frame size
     DIR/evovla/<env>/<policy>-v0/  the Minari dataset
+    DIR/checksums.json             SHA-256 of each file and episode (evovla_sb3.data.checksums)
 
 Episode ``i`` resets with seed ``seed + i`` and draws the policy's noise from
 ``default_rng([seed + i, 7919])``: the same request gives the same demonstrations. The dataset is
@@ -44,7 +45,13 @@ import numpy as np
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from evovla_sb3.data.demos import DemosError, Manifest, dataset_path, read_manifest
+from evovla_sb3.data.demos import (
+    DemosError,
+    Manifest,
+    open_dataset,
+    read_errors,
+    read_manifest,
+)
 from evovla_sb3.fileio import file_lock
 from evovla_sb3.wrappers.providers import POSES_KEY
 
@@ -250,6 +257,7 @@ def _build(root: Path, manifest: Manifest, data: list[dict], env_id: str, adapte
     import minari
     from minari.data_collector import EpisodeBuffer
 
+    from evovla_sb3.data.checksums import write_checksums
     from evovla_sb3.data.collect import _minari_root, install_dataset
     from evovla_sb3.integrations.adapter import make_adapted_env
 
@@ -283,18 +291,22 @@ def _build(root: Path, manifest: Manifest, data: list[dict], env_id: str, adapte
     finally:
         env.close()
     install_dataset(root, build, manifest.dataset_id)
-    Manifest(**{**manifest.request(), "complete": True}).write(root)
+    complete = Manifest(**{**manifest.request(), "complete": True})
+    write_checksums(root, complete, complete.text())  # before the folder reads as complete
+    complete.write(root)
     shutil.rmtree(build, ignore_errors=True)
 
 
-def load_env_demos(root: str | Path, env_id: str | None = None) -> list[EnvDemo]:
+def load_env_demos(
+    root: str | Path, env_id: str | None = None, skip_corrupt: bool = False
+) -> list[EnvDemo]:
     """The demonstrations of an env folder (written by :func:`collect_env_demos`).
 
     Raises :class:`DemosError` if ``root`` is not a complete env folder, or holds another env
-    than ``env_id`` (when given).
+    than ``env_id`` (when given); :class:`~evovla_sb3.data.demos.CorruptDemosError` when its
+    files differ from their checksums, unless ``skip_corrupt``: then the intact episodes load
+    (with a warning naming the others).
     """
-    import minari
-
     manifest = read_manifest(root)
     if manifest.kind != KIND:
         raise DemosError(
@@ -303,20 +315,23 @@ def load_env_demos(root: str | Path, env_id: str | None = None) -> list[EnvDemo]
         )
     if env_id is not None and manifest.task != env_id:
         raise DemosError(f"{root} holds demonstrations of {manifest.task!r}, not {env_id!r}")
-    dataset = minari.MinariDataset(dataset_path(root, manifest) / "data")
+    from evovla_sb3.data.checksums import hdf5_file
+
+    dataset, indices = open_dataset(root, manifest, skip_corrupt)
     out = []
-    for i, episode in enumerate(dataset.iterate_episodes()):
-        infos = episode.infos
-        out.append(
-            EnvDemo(
-                index=int(episode.id),
-                seed=manifest.seed + i,
-                actions=np.asarray(episode.actions),
-                rewards=np.asarray(episode.rewards),
-                frames=np.asarray(infos["frames"], np.uint8),
-                poses={k: np.asarray(v, np.float64) for k, v in infos["poses"].items()},
-                success=np.asarray(infos["is_success"], bool),
-                gripper=np.asarray(infos["gripper"]) if "gripper" in infos else None,
+    with read_errors(root, hdf5_file(root, manifest)):
+        for episode in dataset.iterate_episodes(indices):
+            infos = episode.infos
+            out.append(
+                EnvDemo(
+                    index=int(episode.id),
+                    seed=manifest.seed + int(episode.id),
+                    actions=np.asarray(episode.actions),
+                    rewards=np.asarray(episode.rewards),
+                    frames=np.asarray(infos["frames"], np.uint8),
+                    poses={k: np.asarray(v, np.float64) for k, v in infos["poses"].items()},
+                    success=np.asarray(infos["is_success"], bool),
+                    gripper=np.asarray(infos["gripper"]) if "gripper" in infos else None,
+                )
             )
-        )
     return out

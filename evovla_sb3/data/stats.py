@@ -33,6 +33,7 @@ from gymnasium import spaces
 
 from evovla_sb3.errors import EvoVLAError
 from evovla_sb3.fileio import atomic_write_text
+from evovla_sb3.loading import MAX_TEXT_CHARS, InputFileError, read_json
 
 STATS_FILE = "stats.json"
 NORMALIZATION_DIR = Path(__file__).with_name("normalization")
@@ -40,6 +41,8 @@ KEYS = ("actions", "proprio")
 FIELDS = ("q01", "q99", "mean", "std")
 #: a q01..q99 range narrower than this counts as zero: that dimension maps to 0
 MIN_RANGE = 1e-6
+#: largest stats file read, in bytes (one is ~10 kB: four statistics of two keys)
+MAX_STATS_BYTES = 1_000_000
 
 
 class StatsError(EvoVLAError, ValueError):
@@ -105,6 +108,13 @@ def save_stats(stats: dict, path: str | Path) -> Path:
     return atomic_write_text(path, json.dumps(stats, indent=1) + "\n")
 
 
+def _numbers(value: Any, where: str) -> np.ndarray:
+    try:
+        return np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise StatsError(f"{where} must be a list of numbers") from err
+
+
 def validate_stats(stats: Any, where: str = "stats") -> dict:
     """Check the structure of a stats dict; raise :class:`StatsError` naming the missing key."""
     if not isinstance(stats, dict):
@@ -114,6 +124,11 @@ def validate_stats(stats: Any, where: str = "stats") -> dict:
             raise StatsError(
                 f"{where}: missing key {key!r}; recompute it with `evovla demos stats`"
             )
+    task, count = stats["task"], stats["count"]
+    if not (task is None or (isinstance(task, str) and len(task) <= MAX_TEXT_CHARS)):
+        raise StatsError(f"{where}: task = {task!r:.60} must be a task name")
+    if not isinstance(count, int) or isinstance(count, bool) or count < 1:
+        raise StatsError(f"{where}: count = {count!r:.60} must be the number of demos (>= 1)")
     for key in KEYS:
         block = stats[key]
         if not isinstance(block, dict):
@@ -124,10 +139,7 @@ def validate_stats(stats: Any, where: str = "stats") -> dict:
                 raise StatsError(
                     f"{where}: missing key {key}.{field}; recompute it with `evovla demos stats`"
                 )
-            try:
-                values = np.asarray(block[field], dtype=np.float64)
-            except (TypeError, ValueError) as err:
-                raise StatsError(f"{where}: {key}.{field} must be a list of numbers") from err
+            values = _numbers(block[field], f"{where}: {key}.{field}")
             if values.ndim != 1 or values.size == 0 or not np.all(np.isfinite(values)):
                 raise StatsError(
                     f"{where}: {key}.{field} must be a non-empty list of finite numbers"
@@ -137,8 +149,11 @@ def validate_stats(stats: Any, where: str = "stats") -> dict:
                     f"{where}: {key}.{field} has {values.size} values, the other fields {dims}"
                 )
             dims = values.size
+        steps = block.get("steps", 1)
+        if not isinstance(steps, int) or isinstance(steps, bool) or steps < 1:
+            raise StatsError(f"{where}: {key}.steps = {steps!r:.60} must be a step count (>= 1)")
         if "min_span" in block:
-            span = np.asarray(block["min_span"], dtype=np.float64)
+            span = _numbers(block["min_span"], f"{where}: {key}.min_span")
             if span.shape != (dims,) or not np.all(np.isfinite(span)) or np.any(span < 0):
                 raise StatsError(f"{where}: {key}.min_span must hold {dims} finite numbers >= 0")
     return stats
@@ -154,24 +169,29 @@ def load_stats(path: str | Path) -> dict:
     if not path.is_file():
         raise StatsError(f"{path} does not exist; create it with `evovla demos stats --demos DIR`")
     try:
-        data = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise StatsError(f"{path} is not valid JSON ({err})") from err
+        data = read_json(path, MAX_STATS_BYTES)
+    except InputFileError as err:
+        raise StatsError(f"{err}; recompute it with `evovla demos stats --demos DIR`") from err
     return validate_stats(data, where=str(path))
 
 
-def compute_folder_stats(demos_dir: str | Path, write: bool = True) -> dict:
+def compute_folder_stats(
+    demos_dir: str | Path, write: bool = True, skip_corrupt: bool = False
+) -> dict:
     """Stats of a complete demonstration folder; written to ``DIR/stats.json`` unless ``write``
-    is False.
+    is False. ``skip_corrupt``: of its intact episodes, when some differ from their checksums.
 
     Raises:
-        DemosError: the folder is missing, unfinished or not a demonstration folder.
+        DemosError: the folder is missing, unfinished or not a demonstration folder;
+            :class:`~evovla_sb3.data.demos.CorruptDemosError`: its files differ from their
+            checksums (and ``skip_corrupt`` is False, or no episode is intact).
     """
     from evovla_sb3.data.demos import iter_demos, read_manifest
 
     root = Path(demos_dir)
     manifest = read_manifest(root)
-    stats = compute_stats(iter_demos(root), task=manifest.task, source=str(root.resolve()))
+    demos = iter_demos(root, skip_corrupt)
+    stats = compute_stats(demos, task=manifest.task, source=str(root.resolve()))
     stats["pacing"] = manifest.pacing
     stats["seed"] = manifest.seed
     stats["dataset_id"] = manifest.dataset_id

@@ -111,24 +111,13 @@ class SafetyLimits:
         workspace_high = [0.5, 0.3, 0.4]
         max_lost_tag_steps = 20
         """
-        from dataclasses import fields
-
-        from evovla_sb3.configfile import read_mapping
+        from evovla_sb3.loading import InputFileError, read_mapping, typed_fields
 
         data = read_mapping(path, SafetyError, "safety limits file")
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise SafetyError(
-                f"{path}: unknown key {unknown[0]!r}; the limits are {', '.join(sorted(known))}"
-            )
-        for key in ("workspace_low", "workspace_high"):
-            if key in data:
-                data[key] = tuple(data[key])
         try:
-            return cls(**data)
-        except TypeError as err:  # e.g. a string where a number belongs
-            raise SafetyError(f"{path}: {err}") from err
+            return cls(**typed_fields(cls, data, str(path)))
+        except InputFileError as err:  # e.g. a string where a number belongs
+            raise SafetyError(str(err)) from err
 
 
 @dataclass(frozen=True)

@@ -28,6 +28,7 @@ from evovla_sb3.deploy.safety import SafetyLimits, SafetyMonitor
 from evovla_sb3.envs import env_id
 from evovla_sb3.errors import EvoVLAError
 from evovla_sb3.evaluation.checkpoint import EVAL_SEED_OFFSET
+from evovla_sb3.fileio import atomic_savefig
 
 __all__ = ["DeployError", "DeploySettings", "deploy_checkpoint", "finetune_on_robot", "make_robot"]
 
@@ -354,6 +355,6 @@ def write_stage_figure(before: dict, after: dict, path: Path, task: str) -> Path
     ax.legend()
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
+    atomic_savefig(fig, path, dpi=100)
     plt.close(fig)
     return path

@@ -42,8 +42,10 @@ import numpy as np
 
 from evovla_sb3.errors import EvoVLAError
 from evovla_sb3.extras import require
+from evovla_sb3.fileio import atomic_write_text
 
 __all__ = [
+    "MAX_TAGS",
     "TAG_FAMILY",
     "AprilTagPoseEstimator",
     "CameraModel",
@@ -57,6 +59,8 @@ __all__ = [
 ]
 
 TAG_FAMILY = "tag36h11"
+#: how many ids the tag36h11 family has (ids 0 .. 586), hence the most tags a config holds
+MAX_TAGS = 587
 CODE_BITS = 8  # the black-bordered code square of tag36h11 (6x6 data bits + 1-bit black border)
 PRINTED_BITS = CODE_BITS + 2  # with the 1-bit white border around it
 
@@ -214,6 +218,10 @@ class TagConfig:
         if dup:
             raise TagConfigError(f"{where}: tag ids {dup} appear twice; every tag needs its own id")
         for t in self.tags:
+            if not 0 <= t.tag_id < MAX_TAGS:
+                raise TagConfigError(
+                    f"{where}: tag_id={t.tag_id}: {TAG_FAMILY} ids are 0 .. {MAX_TAGS - 1}"
+                )
             if not t.size > 0:
                 raise TagConfigError(
                     f"{where}: tags.{t.tag_id}.size={t.size}: must be the black square's edge "
@@ -236,40 +244,51 @@ class TagConfig:
 
     @classmethod
     def from_dict(cls, data: dict, source: str = "") -> TagConfig:
+        """Validate a parsed tag config: keys, types (:func:`~evovla_sb3.loading.typed_fields`)
+        and the rules of :meth:`__post_init__`."""
+        from evovla_sb3.loading import InputFileError, typed_fields
+
         where = source or "tag config"
+        if not isinstance(data, dict):
+            raise TagConfigError(f"{where}: must hold a table with [camera] and [[tags]]")
         known = {"family", "camera", "tags"}
         unknown = sorted(set(data) - known)
         if unknown:
             raise TagConfigError(f"{where}: unknown key(s) {unknown}; valid keys: {sorted(known)}")
         if "camera" not in data or "tags" not in data:
             raise TagConfigError(f"{where}: needs a [camera] table and a [[tags]] list")
-        try:
-            camera = CameraModel(**_tuples(data["camera"]))
-            tags = tuple(TagSpec(**_tuples(t)) for t in data["tags"])
-        except TypeError as err:
+        if not isinstance(data["tags"], list) or len(data["tags"]) > MAX_TAGS:
             raise TagConfigError(
-                f"{where}: {err}; camera keys: width, height, fx, fy, cx, cy, position, "
-                "quaternion; tag keys: tag_id, object, size, position, quaternion"
+                f"{where}: tags must be a list of at most {MAX_TAGS} [[tags]] tables (one per "
+                f"{TAG_FAMILY} id)"
+            )
+        family = data.get("family", TAG_FAMILY)
+        if not isinstance(family, str):
+            raise TagConfigError(f"{where}: family must be the string {TAG_FAMILY!r}")
+        try:
+            camera = CameraModel(**typed_fields(CameraModel, data["camera"], f"{where}: camera"))
+            tags = tuple(
+                TagSpec(**typed_fields(TagSpec, t, f"{where}: tags[{i}]"))
+                for i, t in enumerate(data["tags"])
+            )
+        except InputFileError as err:
+            raise TagConfigError(
+                f"{err}; camera keys: width, height, fx, fy, cx, cy, position, quaternion; tag "
+                "keys: tag_id, object, size, position, quaternion"
             ) from err
-        return cls(camera, tags, data.get("family", TAG_FAMILY), source)
+        return cls(camera, tags, family, source)
 
     @classmethod
     def load(cls, path: str | Path) -> TagConfig:
         """Read a TOML (``.toml``) or JSON file."""
-        from evovla_sb3.configfile import read_mapping
+        from evovla_sb3.loading import read_mapping
 
         data = read_mapping(path, TagConfigError, "tag config (docs/deploy.md has an example)")
         return cls.from_dict(data, str(path))
 
     def save(self, path: str | Path) -> Path:
         """Write as JSON."""
-        path = Path(path)
-        path.write_text(json.dumps(self.to_dict(), indent=2) + "\n")
-        return path
-
-
-def _tuples(d: dict) -> dict:
-    return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+        return atomic_write_text(path, json.dumps(self.to_dict(), indent=2) + "\n")
 
 
 # -- estimation ---------------------------------------------------------------------------------

@@ -32,7 +32,7 @@ These are the stages whose hard-negative texts the frames depict in the offline 
 (``pads above X, not level with it``; ``fingers open ... X resting on Y`` false;
 ``gripper beside X, not above it``; ``fingers closed on X`` false). Calibration maps each expert
 state to a discovered stage without reading ground truth (see
-:func:`evovla_sb3.rewards.calibration.state_stage_map`).
+:func:`evovla_sb3.rewards.calibration_frames.state_stage_map`).
 """
 
 from __future__ import annotations

@@ -7,6 +7,8 @@ from pathlib import Path
 import imageio.v2 as imageio
 import numpy as np
 
+from evovla_sb3.fileio import atomic_write
+
 CAMERAS = ("third_person", "wrist")
 
 
@@ -43,7 +45,14 @@ class EpisodeRecorder:
         paths = []
         for camera, frames in self.frames.items():
             path = self.out_dir / f"{stem}_{camera}.mp4"
-            imageio.mimwrite(path, frames, fps=self.fps, macro_block_size=16)
+            # atomic: a kill while it is written leaves no truncated MP4 under its name
+            atomic_write(
+                path,
+                lambda tmp, frames=frames: imageio.mimwrite(
+                    tmp, frames, fps=self.fps, macro_block_size=16
+                ),
+                suffix=".mp4",
+            )
             paths.append(path)
             frames.clear()
         return paths

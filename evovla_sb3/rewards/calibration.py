@@ -13,10 +13,11 @@ changes nothing, a test checks it):
   ``i - 1 == ends[k]``. This is what the tracker needs: ``u_kappa`` rises when the active stage
   is done, and a high ``u_kappa`` on an unfinished stage is exactly a hallucination (HR);
 * near-miss frames from :mod:`evovla_sb3.envs.perturbations`, each a hard negative of one
-  dictionary stage. The policy names the expert state it perturbs; :func:`state_stage_map` maps
-  expert states to discovered stages by replaying the *unperturbed* expert from the same seed,
-  segmenting that clean rollout with the dictionary (as a demonstration would be) and taking, for
-  each expert state, the discovered segment that overlaps its steps most.
+  dictionary stage. The policy names the expert state it perturbs;
+  :func:`~.calibration_frames.state_stage_map` maps expert states to discovered stages by
+  replaying the *unperturbed* expert from the same seed, segmenting that clean rollout with the
+  dictionary (as a demonstration would be) and taking, for each expert state, the discovered
+  segment that overlaps its steps most. The frames are built in :mod:`.calibration_frames`.
 
 Loss, per batch (``s`` the cosine similarities of the image embeddings with the transformed,
 frozen text embeddings of the dictionary's distinct texts; identical texts are one class):
@@ -34,6 +35,11 @@ frozen text embeddings of the dictionary's distinct texts; identical texts are o
 
 ``hard_negatives=False`` is the paper's ablation: no near-miss frames, no hard-negative text in
 the cross-entropy, and margins ``s+ - s-``.
+
+Crash safety: with ``epoch_state`` (``evovla calibrate`` passes ``CKPT.partial``) the training
+state (weights, optimizer, schedule, batch generator, losses) is committed atomically after every
+epoch; a rerun on the same inputs and settings continues after the last committed epoch and
+trains the same weights as an uninterrupted run (any other inputs start afresh).
 """
 
 from __future__ import annotations
@@ -42,29 +48,29 @@ import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 
 import numpy as np
 import torch
 from torch.nn import functional as F
 
 from evovla_sb3.data.augment import random_shift
-from evovla_sb3.data.collect import expert_demo
 from evovla_sb3.data.demos import Demo
-from evovla_sb3.envs import make_env, task_class
-from evovla_sb3.envs.perturbations import NEAR_MISS_POLICIES
+from evovla_sb3.rewards.calibration_frames import (
+    FrameSet,
+    demo_frames,
+    near_miss_frames,
+)
+from evovla_sb3.rewards.calibration_state import EpochState, inputs_key
 from evovla_sb3.rewards.compact import (
     CompactConfig,
     CompactEvaluator,
-    area_resize,
     dictionary_fingerprint,
 )
-from evovla_sb3.stages.offline import segment
-from evovla_sb3.stages.pipeline import discovered_ends
 
 OWN_MARGIN, OTHER_MARGIN, NEAR_MISS_MARGIN = 0.08, 0.02, 0.05
 U_HIGH, U_LOW = 0.7, 0.5  # the tracker's theta, and the near-miss bound of the figures
 SAR_TAU = 0.05
-NEAR_MISS_SEED_OFFSET = 7_000_000  # near-miss episode seeds start here (+ 1000 * seed)
 
 
 @dataclass
@@ -99,172 +105,6 @@ class CalibrationConfig:
     margin_weight: float = 10.0
     shift: int = 3
     model: CompactConfig = field(default_factory=CompactConfig)
-
-
-@dataclass
-class FrameSet:
-    """Frames at the evaluator's resolution with their stage labels.
-
-    ``images`` is uint8 ``(n, 2, S, S, 3)``; ``stage`` the segment (demonstrations) or the stage
-    whose hard negative the frame is (near misses); ``completion`` marks completion frames;
-    ``group`` the demonstration or near-miss episode the frame comes from.
-    """
-
-    images: np.ndarray
-    stage: np.ndarray
-    completion: np.ndarray
-    group: np.ndarray
-
-    def __len__(self) -> int:
-        return len(self.stage)
-
-    def subset(self, mask: np.ndarray) -> FrameSet:
-        return FrameSet(
-            self.images[mask], self.stage[mask], self.completion[mask], self.group[mask]
-        )
-
-    @staticmethod
-    def empty(size: int, views: int = 2) -> FrameSet:
-        return FrameSet(
-            np.zeros((0, views, size, size, 3), np.uint8),
-            np.zeros(0, np.int64),
-            np.zeros(0, bool),
-            np.zeros(0, np.int64),
-        )
-
-
-def resize_views(images: np.ndarray, size: int) -> np.ndarray:
-    """:func:`~evovla_sb3.rewards.compact.area_resize` of uint8 ``(n, V, H, W, 3)`` views."""
-    arr = np.asarray(images)
-    n, v, h, w, _ = arr.shape
-    return area_resize(arr.reshape(n * v, h, w, 3), size).reshape(n, v, size, size, 3)
-
-
-def segment_labels(ends: Sequence[int], num_obs: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per observation ``0..num_obs-1``: the latest stage completed (-1: none yet), and whether
-    it is that stage's completion frame (module docstring)."""
-    ends = np.asarray(ends, dtype=np.int64)
-    actions = np.arange(num_obs) - 1  # observation i follows action i - 1
-    stage = np.searchsorted(ends, actions, side="right") - 1
-    return stage, np.isin(actions, ends)
-
-
-def demo_frames(
-    demos: Sequence[Demo], dictionary, task: str, size: int
-) -> tuple[FrameSet, list[int]]:
-    """Frames of the demonstrations labelled by the discovered segmentation; and the indices of
-    demonstrations the dictionary could not segment (left out)."""
-    ends_all = discovered_ends(dictionary, list(demos), task_class(task).object_names)
-    parts, skipped = [], []
-    for demo, ends in zip(demos, ends_all, strict=True):
-        if ends is None:
-            skipped.append(demo.index)
-            continue
-        obs = demo.observations
-        images = np.stack([obs["image"], obs["wrist_image"]], axis=1)
-        stage, completion = segment_labels(ends, len(images))
-        group = np.full(len(images), demo.index, dtype=np.int64)
-        parts.append(FrameSet(resize_views(images, size), stage, completion, group))
-    if not parts:
-        return FrameSet.empty(size), skipped
-    return _concat(parts), skipped
-
-
-def _concat(parts: list[FrameSet]) -> FrameSet:
-    return FrameSet(
-        *(np.concatenate([getattr(p, f) for p in parts]) for f in FrameSet.__annotations__)
-    )
-
-
-def state_stage_map(task: str, dictionary, seed: int) -> dict[str, int]:
-    """Expert state name -> discovered stage, from a clean expert rollout of episode ``seed``.
-
-    The rollout is segmented with the dictionary exactly as a demonstration is (proprio, object
-    poses, actions; no ground truth); each state maps to the segment overlapping its steps most.
-    Returns ``{}`` if the rollout cannot be segmented.
-    """
-    env = make_env(task, obs_mode="state")
-    try:
-        demo, names = expert_demo(env, seed)
-    finally:
-        env.close()
-    ends = (
-        segment(demo, dictionary.events, task_class(task).object_names)
-        if dictionary.events
-        else None
-    )
-    if ends is None:
-        return {}
-    seg = np.minimum(
-        np.searchsorted(np.asarray(ends), np.arange(len(names)), side="left"), len(ends) - 1
-    )
-    out = {}
-    for name in dict.fromkeys(names):
-        steps = seg[np.asarray(names) == name]
-        out[name] = int(np.bincount(steps).argmax())
-    return out
-
-
-def near_miss_frames(
-    task: str,
-    dictionary,
-    episodes: int,
-    frames_per_episode: int,
-    seed: int,
-    image_size: int,
-    size: int,
-    on_episode: Callable[[], None] | None = None,
-    scene_edits: tuple = (),
-) -> FrameSet:
-    """Hard-negative frames from ``episodes`` episodes of each near-miss policy.
-
-    Episode ``e`` of kind ``j`` uses seed ``NEAR_MISS_SEED_OFFSET + 1000 * seed + 3 * e + j``;
-    frames are rendered at ``image_size`` (the demonstrations' size) and resized to ``size``,
-    in a scene with the demonstrations' ``scene_edits`` (positives and negatives must differ
-    in what happens, never in how the scene looks).
-    """
-    parts = []
-    env = make_env(task, obs_mode="state", image_size=image_size, scene_edits=list(scene_edits))
-    try:
-        for e in range(episodes):
-            for j, policy_cls in enumerate(NEAR_MISS_POLICIES.values()):
-                ep_seed = NEAR_MISS_SEED_OFFSET + 1000 * seed + 3 * e + j
-                mapping = state_stage_map(task, dictionary, ep_seed)
-                obs, _ = env.reset(seed=ep_seed)
-                policy = policy_cls()
-                policy.reset(env, ep_seed)
-                images, stages, seen = [], [], 0
-                for _ in range(env.unwrapped.max_episode_steps):
-                    obs, _, term, trunc, _ = env.step(policy.act(obs))
-                    if trunc or term:
-                        break
-                    label = policy.near_miss
-                    if label is None or label not in mapping:
-                        continue
-                    seen += 1
-                    if seen % 2:  # every other labelled step: more variety per rendered frame
-                        continue
-                    base = env.unwrapped
-                    images.append([base.render_camera("third_person"), base.render_camera("wrist")])
-                    stages.append(mapping[label])
-                    if len(images) >= frames_per_episode:
-                        break
-                if images:
-                    n = len(images)
-                    group = np.full(n, 3 * e + j, dtype=np.int64)
-                    parts.append(
-                        FrameSet(
-                            resize_views(np.asarray(images), size),
-                            np.asarray(stages),
-                            np.zeros(n, bool),
-                            group,
-                        )
-                    )
-                if on_episode is not None:
-                    on_episode()
-    finally:
-        env.close()
-    return _concat(parts) if parts else FrameSet.empty(size)
 
 
 # -- the loss ------------------------------------------------------------------------------------
@@ -351,8 +191,13 @@ def train_evaluator(
     near_miss: FrameSet,
     config: CalibrationConfig,
     on_step: Callable[[int, float], None] | None = None,
+    epoch_state: EpochState | None = None,
 ) -> list[float]:
-    """Train ``evaluator.tower`` in place; returns the mean loss of each epoch."""
+    """Train ``evaluator.tower`` in place; returns the mean loss of each epoch.
+
+    ``epoch_state``: commit the training state there after every epoch, and continue from a
+    state committed for the same inputs (the module docstring).
+    """
     index = TextIndex.of(dictionary)
     texts = torch.from_numpy(evaluator.encode_texts(index.texts))
     if not config.hard_negatives:
@@ -369,8 +214,14 @@ def train_evaluator(
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda s: 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(s, total) / total))
     )
-    history = []
-    for _ in range(config.epochs):
+    history: list[float] = []
+    parts = {"tower": tower, "optimizer": opt, "scheduler": sched, "generator": gen}
+    if epoch_state is not None:
+        epoch_state.key = inputs_key(asdict(config), texts.numpy(), images, stage, is_nm)
+        history = epoch_state.restore(parts)
+        if history and on_step is not None:
+            on_step(len(history) * steps_per_epoch, history[-1])
+    for _ in range(len(history), config.epochs):
         order = torch.randperm(n, generator=gen)
         losses = []
         for b in range(steps_per_epoch):
@@ -395,6 +246,8 @@ def train_evaluator(
             if on_step is not None:
                 on_step(1, losses[-1])
         history.append(float(np.mean(losses)))
+        if epoch_state is not None:
+            epoch_state.commit(parts, history)
     tower.eval()
     return history
 
@@ -484,6 +337,7 @@ def calibrate(
     image_size: int = 128,
     progress=None,
     scene_edits: tuple = (),
+    epoch_state: str | Path | None = None,
 ) -> tuple[CompactEvaluator, dict]:
     """Train a compact evaluator for ``task`` and ``dictionary`` from training-view ``demos``.
 
@@ -495,6 +349,9 @@ def calibrate(
         image_size: side of the demonstrations' images (near misses are rendered at it).
         progress: optional ``rich.progress.Progress`` to report to (stderr).
         scene_edits: the demonstrations' scene edits (near misses are rendered with them).
+        epoch_state: a file to commit the training state to after each epoch, continued by a
+            rerun on the same inputs (:func:`train_evaluator`); the caller deletes it once the
+            evaluator is saved.
 
     Returns the evaluator and a report: held-out figures, split, counts, loss history, seconds.
     """
@@ -520,7 +377,9 @@ def calibrate(
             scene_edits,
         )
         timing["near_miss"] = round(time.perf_counter() - t0, 1)
-    evaluator, report = fit_evaluator(task, dictionary, frames, nm, config, progress, timing, start)
+    evaluator, report = fit_evaluator(
+        task, dictionary, frames, nm, config, progress, timing, start, epoch_state
+    )
     report.update(demos=len(demos), demos_unsegmented=skipped)
     return evaluator, report
 
@@ -534,12 +393,14 @@ def fit_evaluator(
     progress=None,
     timing: dict | None = None,
     start: float | None = None,
+    epoch_state: str | Path | None = None,
 ) -> tuple[CompactEvaluator, dict]:
     """Train a compact evaluator on labelled frames (any env's) and measure it held out.
 
     Demonstrations (``frames.group``) and near-miss episodes are split by group with
     :func:`split_groups`; ``config.model.num_views`` must match the frames' views.
-    Returns the evaluator (its ``metadata`` is the report) and the report.
+    ``epoch_state``: see :func:`calibrate`. Returns the evaluator (its ``metadata`` is the
+    report, ``resumed_at_epoch`` the epochs a rerun found committed) and the report.
     """
     start = time.perf_counter() if start is None else start
     timing = dict(timing or {})
@@ -568,6 +429,7 @@ def fit_evaluator(
     steps = config.epochs * max(1, math.ceil((len(train) + len(nm_train)) / config.batch_size))
     train_id = progress.add_task("training", total=steps) if progress else None
     t0 = time.perf_counter()
+    commits = EpochState(Path(epoch_state)) if epoch_state is not None else None
     history = train_evaluator(
         evaluator,
         dictionary,
@@ -575,6 +437,7 @@ def fit_evaluator(
         nm_train,
         config,
         (lambda n, loss: progress.advance(train_id, n)) if progress else None,
+        commits,
     )
     timing["train"] = round(time.perf_counter() - t0, 1)
     figures = heldout_figures(
@@ -588,6 +451,7 @@ def fit_evaluator(
         "near_miss_train_frames": int(len(nm_train)),
         "heldout": figures,
         "loss_history": history,
+        "resumed_at_epoch": commits.resumed_at if commits is not None else 0,
         "seconds": round(time.perf_counter() - start, 1),
         "seconds_by_phase": timing,
         "config": {**asdict(config), "model": asdict(config.model)},

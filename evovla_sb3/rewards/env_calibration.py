@@ -2,7 +2,7 @@
 
 The same loss, split and held-out figures as the built-in tasks' calibration
 (:mod:`evovla_sb3.rewards.calibration`): frames labelled by the discovered segmentation with
-completion semantics (:func:`~evovla_sb3.rewards.calibration.segment_labels`), here from an
+completion semantics (:func:`~evovla_sb3.rewards.calibration_frames.segment_labels`), here from an
 env's recorded frames (:class:`~evovla_sb3.data.env_demos.EnvDemo`, any number of views) and
 segmented by :func:`evovla_sb3.stages.pose_events.segment_env`. Near-miss frames are not
 rendered (we cannot script near misses of an env we do not know): the hard-negative texts stay
@@ -26,13 +26,8 @@ from dataclasses import replace
 
 import numpy as np
 
-from evovla_sb3.rewards.calibration import (
-    CalibrationConfig,
-    FrameSet,
-    fit_evaluator,
-    resize_views,
-    segment_labels,
-)
+from evovla_sb3.rewards.calibration import CalibrationConfig, fit_evaluator
+from evovla_sb3.rewards.calibration_frames import FrameSet, resize_views, segment_labels
 from evovla_sb3.stages.pose_events import segment_env
 
 __all__ = ["MIN_OPTIMIZER_STEPS", "calibrate_env", "env_demo_frames", "env_discovered_ends"]
@@ -103,6 +98,7 @@ def calibrate_env(
     progress=None,
     min_steps: int = MIN_OPTIMIZER_STEPS,
     negatives: Sequence = (),
+    epoch_state=None,
 ):
     """Train a compact evaluator for ``dictionary`` on an env's demonstrations.
 
@@ -123,6 +119,8 @@ def calibrate_env(
             steps (default :data:`MIN_OPTIMIZER_STEPS`; 0 keeps the epochs as given); the
             report's ``config.epochs`` says how many ran.
         progress: optional ``rich.progress.Progress``.
+        epoch_state: a file the training state is committed to after each epoch, continued by
+            a rerun on the same inputs (:func:`~evovla_sb3.rewards.calibration.calibrate`).
 
     Returns the evaluator (task name = the dictionary's) and its report.
 
@@ -150,7 +148,15 @@ def calibrate_env(
     )
     near_miss = FrameSet.empty(config.model.image_size, views)
     evaluator, report = fit_evaluator(
-        dictionary.task_name, dictionary, frames, near_miss, config, progress, timing, start
+        dictionary.task_name,
+        dictionary,
+        frames,
+        near_miss,
+        config,
+        progress,
+        timing,
+        start,
+        epoch_state,
     )
     report.update(
         demos=len(demos),

@@ -29,6 +29,7 @@ from pathlib import Path
 
 from evovla_sb3.errors import EvoVLAError
 from evovla_sb3.fileio import atomic_write_text
+from evovla_sb3.loading import MAX_TEXT_CHARS, InputFileError, parse_json, read_text
 
 TRIPLET_FIELDS = ("positive", "negative", "hard_negative")
 _STAGE_KEY = re.compile(r"^stage_(\d+)$")
@@ -112,20 +113,15 @@ class StageDictionary:
         return atomic_write_text(path, json.dumps(self.to_json(), indent=2) + "\n")
 
 
-#: longest text a dictionary field may hold, in characters: a stage text or an instruction is a
-#: sentence; a longer one is a broken file (the scorer reads a few dozen tokens of it anyway)
-MAX_TEXT_CHARS = 2_000
 #: largest dictionary file read, in bytes (the shipped ones are < 60 kB with boundaries)
 MAX_FILE_BYTES = 20_000_000
 
 
-def _require_str(obj: dict, key: str, path, stage) -> str:
-    if key not in obj:
-        raise StageDictionaryError(path, stage, key, "missing; add it as a string")
-    value = obj[key]
+def _check_text(value, key: str, kind: str, path, stage) -> str:
+    """``value`` if it is a string of at most :data:`MAX_TEXT_CHARS` characters."""
     if not isinstance(value, str):
         raise StageDictionaryError(
-            path, stage, key, f"must be a string, got {type(value).__name__} {value!r:.80}"
+            path, stage, key, f"{kind}, got {type(value).__name__} {value!r:.80}"
         )
     if len(value) > MAX_TEXT_CHARS:
         raise StageDictionaryError(
@@ -134,20 +130,10 @@ def _require_str(obj: dict, key: str, path, stage) -> str:
     return value
 
 
-def _no_duplicate_keys(pairs: list[tuple[str, object]]) -> dict:
-    """``json.loads``'s object hook: a key given twice is an error, not "the last one wins"."""
-    out: dict = {}
-    for key, value in pairs:
-        if key in out:
-            raise _DuplicateKey(key)
-        out[key] = value
-    return out
-
-
-class _DuplicateKey(ValueError):
-    def __init__(self, key: str) -> None:
-        super().__init__(key)
-        self.key = key
+def _require_str(obj: dict, key: str, path, stage) -> str:
+    if key not in obj:
+        raise StageDictionaryError(path, stage, key, "missing; add it as a string")
+    return _check_text(obj[key], key, "must be a string", path, stage)
 
 
 def _stage_keys(triplets: dict, path) -> list[str]:
@@ -200,8 +186,7 @@ def from_json(data: dict, path: str | Path | None = None) -> StageDictionary:
                 raise StageDictionaryError(
                     path, key, "targets", "names a stage that is not in 'triplets'"
                 )
-            if not isinstance(value, str):
-                raise StageDictionaryError(path, key, "targets", "must be an object name string")
+            _check_text(value, "targets", "must be an object name string", path, key)
         targets = [raw.get(key) for key in keys]
     boundaries = {}
     raw_boundaries = data.get("boundaries") or {}
@@ -235,8 +220,7 @@ def from_json(data: dict, path: str | Path | None = None) -> StageDictionary:
             )
         events = [raw_events[key] for key in keys]
         for key, value in zip(keys, events, strict=True):
-            if not isinstance(value, str):
-                raise StageDictionaryError(path, key, "events", "must be a label string")
+            _check_text(value, "events", "must be a label string", path, key)
     return StageDictionary(
         task_name=task_name,
         task_description=description,
@@ -258,36 +242,7 @@ def load_dictionary(path: str | Path) -> StageDictionary:
     """
     path = Path(path)
     try:
-        size = path.stat().st_size
-        if size > MAX_FILE_BYTES:
-            raise StageDictionaryError(
-                path, None, "<file>", f"is {size:,} bytes; the limit is {MAX_FILE_BYTES:,}"
-            )
-        text = path.read_bytes().decode("utf-8")
-    except OSError as err:
-        raise StageDictionaryError(
-            path, None, "<file>", f"cannot be read ({err.strerror})"
-        ) from err
-    except UnicodeDecodeError as err:
-        raise StageDictionaryError(
-            path,
-            None,
-            "<file>",
-            f"is not UTF-8 text (byte {err.start}: {err.reason}); save it as UTF-8 JSON",
-        ) from err
-    try:
-        data = json.loads(text, object_pairs_hook=_no_duplicate_keys)
-    except _DuplicateKey as err:
-        raise StageDictionaryError(
-            path, None, err.key, "is given twice in one object; keep one"
-        ) from err
-    except RecursionError as err:
-        raise StageDictionaryError(path, None, "<json>", "is nested too deeply") from err
-    except json.JSONDecodeError as err:
-        raise StageDictionaryError(
-            path,
-            None,
-            "<json>",
-            f"invalid JSON at line {err.lineno}, column {err.colno}: {err.msg}",
-        ) from err
+        data = parse_json(read_text(path, MAX_FILE_BYTES), path)
+    except InputFileError as err:
+        raise StageDictionaryError(path, None, err.key, err.problem) from err
     return from_json(data, path)

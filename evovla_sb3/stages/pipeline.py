@@ -29,7 +29,7 @@ DISCOVERY_DEMOS = 10  # the paper discovers each task's stages from ten demonstr
 SHIPPED_SEED = 0
 
 
-def _checked_demos(task: str, demos_dir: str | Path) -> list[Demo]:
+def _checked_demos(task: str, demos_dir: str | Path, skip_corrupt: bool = False) -> list[Demo]:
     manifest = read_manifest(demos_dir)
     if manifest.kind != "task":
         raise DemosError(
@@ -42,7 +42,7 @@ def _checked_demos(task: str, demos_dir: str | Path) -> list[Demo]:
             f"{demos_dir} holds demonstrations of {manifest.task!r}, not {task!r}; pass "
             f"--task {manifest.task} or another --demos folder"
         )
-    return load_demos(demos_dir)
+    return load_demos(demos_dir, skip_corrupt)
 
 
 def discover_folder(
@@ -51,6 +51,7 @@ def discover_folder(
     backend: str = "offline",
     num_videos: int = DISCOVERY_DEMOS,
     client=None,
+    skip_corrupt: bool = False,
 ) -> StageDictionary:
     """Discover a stage dictionary for ``task`` from the demonstrations in ``demos_dir``.
 
@@ -61,26 +62,34 @@ def discover_folder(
             paper's Gemini 2.5 Pro workflow on the first ``num_videos`` third-person videos).
         num_videos: videos sent to Gemini.
         client: a ``google.genai`` client (tests pass a fake one).
+        skip_corrupt: discover from the intact episodes of a folder whose files differ from
+            their checksums (a warning names the others) instead of raising
+            :class:`~evovla_sb3.data.demos.CorruptDemosError`.
     """
     if backend not in BACKENDS:
         raise ValueError(f"backend={backend!r} is not valid; choose one of {', '.join(BACKENDS)}")
     cls = task_class(task)
     if backend == "offline":
         return discover_offline(
-            _checked_demos(task, demos_dir), task, cls.instruction, cls.object_names
+            _checked_demos(task, demos_dir, skip_corrupt), task, cls.instruction, cls.object_names
         )
+    from evovla_sb3.data.checksums import check_files
     from evovla_sb3.stages.gemini import discover_with_gemini
 
     manifest = read_manifest(demos_dir)
     videos = [video_path(demos_dir, i) for i in range(min(num_videos, manifest.episodes))]
+    check_files(demos_dir, videos)  # what is uploaded is what was collected
     return discover_with_gemini(task, cls.instruction, videos, client=client)
 
 
-def discover_env_folder(demos_dir: str | Path, backend: str = "offline") -> StageDictionary:
+def discover_env_folder(
+    demos_dir: str | Path, backend: str = "offline", skip_corrupt: bool = False
+) -> StageDictionary:
     """Discover the stage dictionary of a gym env's demonstration folder from its poses.
 
     Raises :class:`DemosError` for a built-in task's folder (those need ``--task``) or a
-    backend other than ``offline`` (Gemini reads the tasks' videos).
+    backend other than ``offline`` (Gemini reads the tasks' videos); ``skip_corrupt`` as in
+    :func:`discover_folder`.
     """
     from evovla_sb3.data.env_demos import KIND, load_env_demos
     from evovla_sb3.integrations.adapter import adapter_for
@@ -95,7 +104,7 @@ def discover_env_folder(demos_dir: str | Path, backend: str = "offline") -> Stag
     if backend != "offline":
         raise DemosError(f"--backend {backend}: a gym env's folder is discovered offline only")
     adapter = adapter_for(manifest.task)
-    demos = load_env_demos(demos_dir)
+    demos = load_env_demos(demos_dir, skip_corrupt=skip_corrupt)
     return discover_env(demos, manifest.task, adapter.instruction, adapter.objects)
 
 
@@ -119,13 +128,18 @@ def discovered_ends(dictionary: StageDictionary, demos: list[Demo], object_names
 
 
 def recall_folder(
-    task: str, dictionary: StageDictionary | str | Path, demos_dir: str | Path
+    task: str,
+    dictionary: StageDictionary | str | Path,
+    demos_dir: str | Path,
+    skip_corrupt: bool = False,
 ) -> RecallResult:
-    """Recall and precision of a dictionary's segmentation against a folder's ground truth."""
+    """Recall and precision of a dictionary's segmentation against a folder's ground truth
+    (``skip_corrupt``: of the intact episodes, as in :func:`discover_folder`)."""
     if not isinstance(dictionary, StageDictionary):
         dictionary = load_dictionary(dictionary)
-    demos = _checked_demos(task, demos_dir)
-    truth = load_ground_truth(demos_dir)  # evaluation: the one reader of eval_only/
+    demos = _checked_demos(task, demos_dir, skip_corrupt)
+    # evaluation: the one reader of eval_only/, for the demos that loaded
+    truth = load_ground_truth(demos_dir, [demo.index for demo in demos])
     ends = discovered_ends(dictionary, demos, task_class(task).object_names)
     return stage_recall(
         [g.stage_ends() for g in truth], ends, truth[0].stage_names, dictionary.num_stages

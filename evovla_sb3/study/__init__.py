@@ -78,6 +78,7 @@ def run_study(
     cache: str | Path | None = None,
     reference: str | None = None,
     trial_command: list[str] | None = None,
+    trust_pickle: bool = False,
     console=None,
 ) -> dict[str, Any]:
     """Run (or continue) the study of ``spec_path``; aggregate; return a summary.
@@ -85,6 +86,8 @@ def run_study(
     Every input is checked before any trial starts (:class:`StudyError`, CLI exit 2). The
     summary's ``failed`` lists the trials that did not finish (CLI exit 1 when not empty).
     ``trial_command`` replaces ``python -m evovla_sb3.cli train`` (tests use a fake trainer).
+    ``trust_pickle``: trials resume from bundles written before safe bundles (``evovla train
+    --resume --trust-pickle``); without it such a trial fails and names ``evovla bundle upgrade``.
     """
     from rich.console import Console
 
@@ -129,7 +132,9 @@ def run_study(
         results_dir.mkdir(parents=True, exist_ok=True)
         runner.write_json(results_dir / "study.json", meta)  # portable: no local paths
         command = trial_command or runner.default_command()
-        jobs = runner.plan_trials(trials, study_dir, results_dir, sha, command, cache.resolve())
+        jobs = runner.plan_trials(
+            trials, study_dir, results_dir, sha, command, cache.resolve(), trust_pickle
+        )
         counts = {a: sum(j["action"] == a for j in jobs) for a in ("skip", "resume", "fresh")}
         console.print(
             f"study {spec.name} at {sha[:12]}: {len(jobs)} trial(s); {counts['skip']} finished, "

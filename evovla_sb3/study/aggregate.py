@@ -33,7 +33,7 @@ import numpy as np
 
 from evovla_sb3.evaluation.statistics import sign_test_p
 from evovla_sb3.extras import MissingExtraError, require
-from evovla_sb3.fileio import atomic_write_text
+from evovla_sb3.fileio import atomic_savefig, atomic_write_text
 from evovla_sb3.study.grid import StudyError
 
 __all__ = [
@@ -364,7 +364,7 @@ def write_figures(results: dict, reports: dict, out: Path) -> list[str]:
         ax.legend(fontsize=7, loc="best")
         fig.tight_layout()
         names.append(f"learning_curves_{task}.png")
-        fig.savefig(out / names[-1], dpi=100)
+        atomic_savefig(fig, out / names[-1], dpi=100)
         plt.close(fig)
 
         fig, ax = plt.subplots(figsize=(6, 3.5))
@@ -383,7 +383,7 @@ def write_figures(results: dict, reports: dict, out: Path) -> list[str]:
         ax.set_title(f"{task}: final SR, 95% t-interval; dots: seeds, dashes: BC-only")
         fig.tight_layout()
         names.append(f"final_sr_{task}.png")
-        fig.savefig(out / names[-1], dpi=100)
+        atomic_savefig(fig, out / names[-1], dpi=100)
         plt.close(fig)
     return names
 

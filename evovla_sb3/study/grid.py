@@ -167,7 +167,7 @@ def spec_from_dict(data: dict[str, Any], source: str = "study") -> StudySpec:
         )
         methods[method] = table
     reference = data.get("reference")
-    if reference is not None and reference not in methods:
+    if reference is not None and (not isinstance(reference, str) or reference not in methods):
         raise StudyError(
             f"{_where(source, 'reference')} = {reference!r} is not a method; choose one of "
             f"{', '.join(methods)}"
@@ -177,7 +177,7 @@ def spec_from_dict(data: dict[str, Any], source: str = "study") -> StudySpec:
 
 def load_spec(path: str | Path) -> StudySpec:
     """Read and validate a study spec (``.toml`` or ``.json``); :class:`StudyError` if bad."""
-    from evovla_sb3.configfile import read_mapping
+    from evovla_sb3.loading import read_mapping
 
     return spec_from_dict(read_mapping(path, StudyError, "study file"), str(path))
 

@@ -46,6 +46,7 @@ from evovla_sb3.study.grid import StudyError, Trial, config_hash
 __all__ = ["default_command", "pin_commit", "plan_trials", "run_jobs", "run_trial", "write_json"]
 
 STATUS_FINISHED, STATUS_FAILED, STATUS_RUNNING = "finished", "failed", "running"
+DELETING = ".deleting-"  # a run folder being deleted (renamed first, then removed)
 # PR_SET_PDEATHSIG from <sys/prctl.h>; libc is loaded now because a preexec_fn must not load
 # libraries (it runs between fork and exec, possibly in a multi-threaded Ray worker)
 _PR_SET_PDEATHSIG = 1
@@ -131,7 +132,12 @@ def pin_commit(
 
 
 def ensure_worktree(root: Path, path: Path, sha: str) -> Path:
-    """A detached git worktree of ``sha`` at ``path`` (made, reused, or moved to ``sha``)."""
+    """A detached git worktree of ``sha`` at ``path`` (made, reused, or moved to ``sha``).
+
+    A reused worktree whose tracked files differ from its commit (a checkout that a kill
+    interrupted: files or the index missing) is checked out again: the trials run the pinned
+    commit exactly.
+    """
     if path.exists():
         if not (path / ".git").exists():
             raise StudyError(f"{path} exists and is not a git worktree; remove it")
@@ -140,8 +146,8 @@ def ensure_worktree(root: Path, path: Path, sha: str) -> Path:
         )
         if proc.returncode != 0:  # e.g. a study folder copied from another machine
             raise StudyError(f"{path} is a broken git worktree ({proc.stderr.strip()}); remove it")
-        if proc.stdout.strip() != sha:
-            _git(path, "checkout", "--quiet", "--detach", sha)
+        if proc.stdout.strip() != sha or _git(path, "status", "--porcelain", "-uno"):
+            _git(path, "checkout", "--quiet", "--force", "--detach", sha)
         return path
     path.parent.mkdir(parents=True, exist_ok=True)
     _git(root, "worktree", "prune")  # forget worktrees whose folders were deleted
@@ -222,10 +228,17 @@ def _matches(meta: dict | None, chash: str, sha: str) -> bool:
 
 
 def plan_trials(
-    trials: list[Trial], study_dir: Path, results_dir: Path, sha: str, command: list[str], cache
+    trials: list[Trial],
+    study_dir: Path,
+    results_dir: Path,
+    sha: str,
+    command: list[str],
+    cache,
+    trust_pickle: bool = False,
 ) -> list[dict]:
     """One job per trial (plain data, so Ray can ship it) with its ``action``: ``skip``,
-    ``resume`` or ``fresh``; ``publish`` marks finished ones whose report is not yet copied."""
+    ``resume`` or ``fresh``; ``publish`` marks finished ones whose report is not yet copied;
+    ``trust_pickle`` resumes trials from bundles that need unpickling (``--trust-pickle``)."""
     jobs = []
     for trial in trials:
         trial_dir = study_dir / "trials" / trial.trial_id
@@ -259,6 +272,7 @@ def plan_trials(
                 "env": {},
                 "action": action,
                 "publish": done and not published,
+                "trust_pickle": trust_pickle,
             }
         )
     return jobs
@@ -299,8 +313,14 @@ def run_trial(job: dict) -> dict:
             publish(job, json.loads((run_dir / "report.json").read_text()))
         return record
     resume = job["action"] == "resume"
-    if not resume and run_dir.exists():
-        shutil.rmtree(run_dir)  # another config or commit, or no bundle to continue from
+    for trash in trial_dir.glob(f"{DELETING}*"):  # a deletion a kill interrupted
+        shutil.rmtree(trash, ignore_errors=True)
+    if not resume and run_dir.exists():  # another config or commit, or no bundle to continue
+        # renamed first: a kill during the deletion leaves no half-deleted run folder whose
+        # bundles the next invocation would try to resume
+        trash = trial_dir / f"{DELETING}run-{os.getpid()}"
+        os.replace(run_dir, trash)
+        shutil.rmtree(trash)
     trial_dir.mkdir(parents=True, exist_ok=True)
     write_json(trial_dir / "config.json", job["config"])
     same = _matches(record, job["config_hash"], job["commit"])
@@ -315,6 +335,8 @@ def run_trial(job: dict) -> dict:
     write_json(trial_dir / "trial.json", record)
     argv = [*job["command"], "--config", str(trial_dir / "config.json"), "--out", str(run_dir)]
     argv += ["--cache", job["cache"], "--json"] + (["--resume"] if resume else [])
+    if resume and job.get("trust_pickle"):
+        argv.append("--trust-pickle")
     t0 = time.time()
     with open(trial_dir / "train.log", "a") as log:
         log.write(f"### attempt {record['attempts']}: {' '.join(argv)}\n")

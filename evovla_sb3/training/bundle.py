@@ -36,14 +36,12 @@ the mismatch (``--resume`` and ``evovla eval`` exit 2 on it).
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import random
 import shutil
 import time
 import warnings
-import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -51,11 +49,29 @@ from typing import Any
 import numpy as np
 import torch as th
 
-from evovla_sb3.errors import EvoVLAError
+from evovla_sb3.data.stats import StatsError, validate_stats
+from evovla_sb3.fileio import file_sha256
+from evovla_sb3.training.bundle_files import (
+    ANCHOR,
+    BUNDLE_FORMAT,
+    LEGACY_FORMATS,
+    META,
+    MODEL,
+    BundleError,
+    CorruptBundleError,
+    UnsafeBundleError,
+    UnsafeBundleWarning,
+    check_history,
+    check_meta,
+    fix_hint,
+    needs_pickle,
+    read_member,
+    verify_manifest,
+)
 from evovla_sb3.training.config import TrainConfig, config_from_dict
 from evovla_sb3.training.safe_model import (
+    DamagedModelError,
     UnsafeFileError,
-    check_model_file,
     load_model,
     save_model,
     weights_only_load,
@@ -78,45 +94,8 @@ __all__ = [
     "upgrade_bundle",
 ]
 
-BUNDLE_FORMAT = "evovla-bundle-v2"
-#: formats before safe bundles: their model.zip, rng.pt and shaping_state.pt hold pickles
-LEGACY_FORMATS = ("evovla-bundle-v1",)
-META = "bundle.json"
-MODEL = "model.zip"
-ANCHOR = "anchor_policy.pt"  # optional: the clone anchor's weights (tensors only)
 # per-env buffers of LongHorizonMemory: episode state, reset at every episode start
 _LHM_EPISODE_BUFFERS = ("items", "valid", "timestamps", "uses", "t", "gru_state", "prev_x")
-
-
-class BundleError(EvoVLAError, ValueError):
-    """A checkpoint bundle that is missing, incomplete, or does not fit the request."""
-
-
-class UnsafeBundleError(BundleError):
-    """A bundle file that would only load by unpickling objects (refused without trust)."""
-
-
-class CorruptBundleError(BundleError):
-    """A bundle file whose bytes differ from the SHA-256 in ``bundle.json``."""
-
-
-class UnsafeBundleWarning(UserWarning):
-    """A bundle loaded with ``trust_pickle``: some of its files were unpickled."""
-
-
-def _fix(path: Path) -> str:
-    return (
-        f"If {path} comes from a source you trust, convert it once with `evovla bundle "
-        f"upgrade {path}` (or pass --trust-pickle)"
-    )
-
-
-def _sha256(file: Path) -> str:
-    digest = hashlib.sha256()
-    with open(file, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def _tensors_only(obj):
@@ -282,7 +261,7 @@ def _finish(tmp: Path, folder: Path, meta: dict) -> Path:
     """Add the file list and SHA-256 manifest, write ``bundle.json`` last (it marks the bundle
     complete) and move ``tmp`` to ``folder`` atomically."""
     files = sorted(p.name for p in tmp.iterdir() if p.name != META)
-    meta = {**meta, "files": files, "sha256": {name: _sha256(tmp / name) for name in files}}
+    meta = {**meta, "files": files, "sha256": {name: file_sha256(tmp / name) for name in files}}
     (tmp / META).write_text(json.dumps(meta, indent=1) + "\n")
     old = folder.with_name(f".old-{folder.name}-{os.getpid()}")
     if folder.exists():
@@ -318,7 +297,7 @@ class Bundle:
 
     def _load(self, name: str):
         try:
-            return weights_only_load(self.path / name, self.trust_pickle, _fix(self.path))
+            return weights_only_load(self.path / name, self.trust_pickle, fix_hint(self.path))
         except UnsafeFileError as err:
             raise UnsafeBundleError(str(err)) from None
 
@@ -337,7 +316,7 @@ class Bundle:
         except pickle.UnpicklingError:
             raise UnsafeBundleError(
                 f"{self.path / 'evaluator.pt'}: it holds pickled objects; loading it would run "
-                f"code the file names: refused. {_fix(self.path)}"
+                f"code the file names: refused. {fix_hint(self.path)}"
             ) from None
 
     def shaping_state(self) -> dict | None:
@@ -366,44 +345,12 @@ class Bundle:
         objects = self.meta.get("model_objects")
         try:
             return load_model(
-                cls, self.path / MODEL, objects, env, device, self.trust_pickle, _fix(self.path)
+                cls, self.path / MODEL, objects, env, device, self.trust_pickle, fix_hint(self.path)
             )
         except UnsafeFileError as err:
             raise UnsafeBundleError(str(err)) from None
-
-
-def _verify_manifest(path: Path, meta: dict) -> None:
-    """Every listed file's SHA-256 as ``bundle.json`` records it (:class:`CorruptBundleError`)."""
-    manifest = meta.get("sha256")
-    if not isinstance(manifest, dict) or set(manifest) != set(meta["files"]):
-        raise CorruptBundleError(
-            f"{path / META}: its SHA-256 manifest does not list every file; the bundle is "
-            "damaged: copy it again or use another checkpoint"
-        )
-    for name in meta["files"]:
-        if _sha256(path / name) != manifest[name]:
-            raise CorruptBundleError(
-                f"{path / name}: its SHA-256 differs from the one in {META} (a truncated or "
-                "corrupted copy); copy the bundle again or use another checkpoint"
-            )
-
-
-def _needs_pickle(path: Path, meta: dict) -> list[tuple[str, str]]:
-    """``[(file, refusal)]`` for the files that would only load by unpickling (nothing of them
-    is unpickled here)."""
-    found = []
-    for name in meta["files"]:
-        file = path / name
-        try:
-            if name.endswith(".pt"):
-                weights_only_load(file, fix=_fix(path))
-            elif name == MODEL:
-                check_model_file(file, _fix(path))
-        except UnsafeFileError as err:
-            found.append((name, str(err)))
-        except (zipfile.BadZipFile, KeyError, RuntimeError, OSError, EOFError, ValueError) as err:
-            raise BundleError(f"{file} is damaged ({err}); use another checkpoint") from err
-    return found
+        except DamagedModelError as err:
+            raise CorruptBundleError(f"{err}; use another checkpoint") from None
 
 
 def load_bundle(path: str | Path, trust_pickle: bool = False) -> Bundle:
@@ -422,11 +369,12 @@ def load_bundle(path: str | Path, trust_pickle: bool = False) -> Bundle:
             f"{path} is not a checkpoint bundle (no {META}); pass a folder written by "
             "`evovla train`, e.g. OUT/final or OUT/checkpoints/step_N"
         )
+    meta = read_member(path, META)
+    fmt = meta.get("format") if isinstance(meta, dict) else None
+    if fmt != BUNDLE_FORMAT and fmt not in LEGACY_FORMATS:
+        raise BundleError(f"{meta_file}: format {fmt!r:.60}, expected {BUNDLE_FORMAT!r}")
+    check_meta(meta, meta_file)
     try:
-        meta = json.loads(meta_file.read_text())
-        fmt = meta.get("format")
-        if fmt != BUNDLE_FORMAT and fmt not in LEGACY_FORMATS:
-            raise BundleError(f"{meta_file}: format {fmt!r}, expected {BUNDLE_FORMAT!r}")
         missing = [f for f in meta["files"] if not (path / f).is_file()]
         if missing:
             raise BundleError(f"{path} is incomplete: missing {missing}")
@@ -435,25 +383,27 @@ def load_bundle(path: str | Path, trust_pickle: bool = False) -> Bundle:
                 raise UnsafeBundleError(
                     f"{path} was written before safe bundles ({fmt}): its {MODEL}, rng.pt and "
                     "shaping_state.pt hold pickled objects, and loading them would run code the "
-                    f"files name: refused. {_fix(path)}"
+                    f"files name: refused. {fix_hint(path)}"
                 )
             unpickled = [f for f in meta["files"] if f in (MODEL, "rng.pt", "shaping_state.pt")]
         else:
-            _verify_manifest(path, meta)
-            unsafe = _needs_pickle(path, meta)
+            verify_manifest(path, meta)
+            unsafe = needs_pickle(path, meta)
             if unsafe and not trust_pickle:
                 raise UnsafeBundleError(unsafe[0][1])
             unpickled = [name for name, _ in unsafe]
-        saved = json.loads((path / "train_config.json").read_text())
+        saved = read_member(path, "train_config.json")
         # bundles saved before policy_velocities existed read all 28 proprio entries
         if isinstance(saved, dict):
             saved.setdefault("policy_velocities", True)
         config = config_from_dict(saved, str(path / "train_config.json"))
-        shaping_json = json.loads((path / "shaping_config.json").read_text())
+        shaping_json = read_member(path, "shaping_config.json")
         shaping_config = None if shaping_json is None else ShapingConfig.from_dict(shaping_json)
-        stats = json.loads((path / "normalization.json").read_text())
-        history = json.loads((path / "history.json").read_text())
-    except (json.JSONDecodeError, KeyError, UnicodeDecodeError) as err:
+        stats = validate_stats(
+            read_member(path, "normalization.json"), str(path / "normalization.json")
+        )
+        history = check_history(read_member(path, "history.json"), path / "history.json")
+    except (KeyError, StatsError) as err:
         raise BundleError(f"{path} is damaged ({err}); use another checkpoint") from err
     if unpickled:
         warnings.warn(

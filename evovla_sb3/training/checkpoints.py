@@ -11,6 +11,7 @@ Example::
 
 from __future__ import annotations
 
+import os
 import re
 import shutil
 from pathlib import Path
@@ -22,9 +23,9 @@ __all__ = [
     "POLICY_FIELDS",
     "SHAPE_FIELDS",
     "check_compatible",
-    "clean_partial",
     "latest_bundle",
     "prune_bundles",
+    "recover_partial",
     "shape_diff",
 ]
 
@@ -55,19 +56,61 @@ def prune_bundles(checkpoints: str | Path, keep: int = 3) -> list[Path]:
             steps.append((int(match.group(1)), child))
     doomed = [path for step, path in sorted(steps)[:-keep] if step > 0] if keep > 0 else []
     for path in doomed:
-        shutil.rmtree(path, ignore_errors=True)
+        # renamed first: a kill during the deletion leaves no half-deleted bundle that still
+        # has its bundle.json (recover_partial finishes the deletion)
+        trash = path.with_name(f"{DELETING}{path.name}-{os.getpid()}")
+        os.replace(path, trash)
+        shutil.rmtree(trash, ignore_errors=True)
     return doomed
 
 
-def clean_partial(checkpoints: str | Path) -> list[Path]:
-    """Remove the temporary folders a killed :func:`save_bundle` left; returns them."""
-    folder = Path(checkpoints)
+# the folders a bundle's commit (bundle._finish) and pruning leave while they work:
+# .tmp-NAME-PID the new bundle (complete once it holds bundle.json), .old-NAME-PID the bundle it
+# replaces, .del-NAME-PID a pruned one
+NEW, OLD, DELETING = ".tmp-", ".old-", ".del-"
+
+
+def _writer_alive(child: Path) -> bool:
+    """Whether the process that named ``child`` (``...-PID``) is another live one."""
+    pid = child.name.rsplit("-", 1)[-1]
+    if not pid.isdigit() or int(pid) == os.getpid():
+        return False
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # alive, another user's
+        return True
+    return True
+
+
+def recover_partial(folder: str | Path) -> list[Path]:
+    """Settle what a killed bundle commit or pruning left in ``folder``; returns the folders
+    it removed.
+
+    A commit renames the old bundle aside (``.old-``) and the complete new one into place
+    (``.tmp-``, complete once it holds ``bundle.json``): killed between the two renames, the
+    bundle's name is missing and the new one is moved into place (else the old one back), so a
+    kill leaves the previous bundle or the new one, never neither. Everything else of the kind
+    (an unfinished ``.tmp-``, a replaced ``.old-``, a pruned ``.del-``) is deleted. Folders of a
+    live process are left alone.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
     removed = []
-    if folder.is_dir():
-        for child in folder.iterdir():
-            if child.name.startswith((".tmp-", ".old-")):
-                shutil.rmtree(child, ignore_errors=True)
-                removed.append(child)
+    for prefix in (NEW, OLD):  # the new bundle first, then the old one where none came
+        for child in sorted(folder.iterdir()):
+            if not child.name.startswith(prefix) or _writer_alive(child):
+                continue
+            name = child.name[len(prefix) :].rsplit("-", 1)[0]
+            target = folder / name
+            if name and not target.exists() and (child / META).is_file():
+                os.replace(child, target)
+    for child in folder.iterdir():
+        if child.name.startswith((NEW, OLD, DELETING)) and not _writer_alive(child):
+            shutil.rmtree(child, ignore_errors=True)
+            removed.append(child)
     return removed
 
 

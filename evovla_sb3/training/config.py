@@ -136,6 +136,9 @@ class TrainConfig(Settings):
         near_miss_episodes: near-miss episodes per perturbation kind for calibration, int >= 0.
         demos_dir: an existing demonstration folder of the task to use instead of collecting
             ``demos`` into the cache (None: collect; all of its demos are used).
+        skip_corrupt: train on the intact episodes of demonstrations whose files differ from
+            their checksums (a warning names the skipped ones), bool; False (the default): such
+            a folder stops the run before any work (exit 2). ``evovla train --skip-corrupt``.
         ablations: names from ``ABLATIONS`` applied to the shaping.
         backbone: policy image backbone name (see ``evovla_sb3.policies``).
         features_dim: width of the policy's fused trunk, int in [8, 4096].
@@ -198,6 +201,7 @@ class TrainConfig(Settings):
     max_episode_steps: Annotated[int, _int(8)] | None = None
     near_miss_episodes: Annotated[int, _int(0)] = 4
     demos_dir: str | None = None
+    skip_corrupt: bool = False
     ablations: list[Literal[ABLATIONS]] = Field(default_factory=list)
     backbone: Annotated[str, Field(min_length=1)] = "cnn"
     features_dim: Annotated[int, _int(8, 4096)] = 256
@@ -248,7 +252,7 @@ def config_from_dict(data: Any, source: str | None = None) -> TrainConfig:
 def load_config(path: str | Path, overrides: tuple[str, ...] | list[str] = ()) -> TrainConfig:
     """Read a TOML (``.toml``) or JSON (``.json``) training config, then ``overrides``
     (``KEY=VALUE``, dotted keys for nested tables: ``ppo.learning_rate=3e-4``), validated."""
-    from evovla_sb3.configfile import read_mapping
+    from evovla_sb3.loading import read_mapping
 
     data = read_mapping(path, ConfigError, "config file")
     source = f"{path} + --set" if overrides else str(path)

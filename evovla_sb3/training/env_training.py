@@ -35,7 +35,7 @@ import gymnasium as gym
 import numpy as np
 from pydantic import Field, model_validator
 
-from evovla_sb3.fileio import atomic_write_text
+from evovla_sb3.fileio import atomic_savefig, atomic_write_text
 from evovla_sb3.rewards.shaping import ShapingConfig
 from evovla_sb3.settings import ConfigError, Settings
 
@@ -353,6 +353,6 @@ def plot_learning_curves(
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    atomic_savefig(fig, path, dpi=110)
     plt.close(fig)
     return Path(path)

@@ -11,19 +11,23 @@ Phases, each timed into the report:
    (``config.calibrate_epochs``), and the IoU map from discovered to ground-truth stages
    (evaluation only: it serves the HR metric).
 3. **BC** (not for ``ppo``): replay the demos through the shaping, L1 on normalized action
-   chunks, log-std to ``bc_log_std``, critic warm-up (:mod:`evovla_sb3.training.bc`); then a
-   BC-only evaluation and a first bundle at step 0.
+   chunks, log-std to ``bc_log_std``, critic warm-up (:mod:`evovla_sb3.training.bc`); then the
+   first bundle at step 0 (the clone), a BC-only evaluation, and the step-0 bundle again with
+   it (a run killed during that evaluation resumes from the clone and evaluates it again).
 4. **PPO**: DualValuePPO (evovla) or SB3 PPO (baselines) on ``n_envs`` DummyVecEnv envs,
    periodic evaluation and bundles (:class:`~evovla_sb3.training.callbacks.TrainCallback`),
    TensorBoard logs in ``out/tb``.
-5. **eval**: ``eval_episodes`` held-out seeds; the final bundle in ``out/final``; the report.
+5. **eval**: ``eval_episodes`` held-out seeds; the final bundle in ``out/final``; the report,
+   written last: ``report.json`` exists only for a run that has finished.
 
 ``source`` (an :class:`~evovla_sb3.training.envs.EnvSource`) runs phases 3-5 on other envs of
 the same spaces (``evovla deploy --finetune-steps``: a robot under its safety monitor) and
 ``init_from`` starts BC from a bundle's policy weights instead of a fresh policy.
 
 ``--resume`` continues from the latest bundle in ``out/checkpoints``: model, optimizer, step
-count, shaping states, RNG states and the history continue; episodes in progress restart.
+count, shaping states, RNG states and the history continue; episodes in progress restart. A
+bundle is committed by renames (:mod:`~evovla_sb3.training.checkpoints`), so a kill leaves the
+previous bundle or the new one, and the next run's :func:`recover_partial` settles which.
 """
 
 from __future__ import annotations
@@ -49,9 +53,9 @@ from evovla_sb3.training.bundle import (
 )
 from evovla_sb3.training.checkpoints import (
     check_compatible,
-    clean_partial,
     latest_bundle,
     prune_bundles,
+    recover_partial,
 )
 from evovla_sb3.training.config import TrainConfig
 from evovla_sb3.training.envs import TRAIN_SEED_OFFSET, make_venv, shaping_config_for, shaping_of
@@ -116,14 +120,20 @@ def validate_run(
                 f"demos_dir {config.demos_dir} holds demonstrations of {manifest.task!r}, not "
                 f"{config.task!r}; pass another folder or --task {manifest.task}"
             )
+        from evovla_sb3.data.checksums import check_dataset
+
+        # CorruptDemosError (exit 2) before any work, unless skip_corrupt
+        check_dataset(config.demos_dir, manifest, config.skip_corrupt)
     if out.exists() and not out.is_dir():
         raise TrainInputError(f"--out {out} is a file; pass a folder")
     checkpoints = out / "checkpoints"
+    recover_partial(checkpoints)  # settle a bundle a killed run was replacing, then look
     latest = latest_bundle(checkpoints)
     if resume:
         if latest is None:
             raise TrainInputError(
-                f"--resume: {checkpoints} holds no complete checkpoint bundle; start the run "
+                f"--resume: {checkpoints} holds no complete checkpoint bundle (a run killed "
+                "before its first one, the BC clone, has nothing to continue); start the run "
                 "without --resume"
             )
         bundle = load_bundle(latest, trust_pickle)
@@ -314,12 +324,14 @@ def run_training(
         init_bundle = load_bundle(init_from, trust_pickle)  # BundleError: not a bundle
         _check_same_policy(init_bundle, config)
     out.mkdir(parents=True, exist_ok=True)
-    clean_partial(out / "checkpoints")
+    recover_partial(out)  # final/ of a run killed while writing it
     run = _Run(config, out, console, *_inputs(config, bundle, cache, console, source), source)
     run.venv = run.make_training_venv()
     try:
         if bundle is not None:
             _resumed_model(run, bundle)
+            if bundle.step == 0 and not run.history["evals"]:  # killed during the first one
+                _first_evaluation(run)
         else:
             _new_model(run, init_bundle)
             _warm_start(run, cloned=clones(config) or init_bundle is not None)
@@ -399,14 +411,21 @@ def _new_model(run: _Run, init_bundle) -> None:
 
 def _warm_start(run: _Run, cloned: bool) -> None:
     """BC with its DAgger rounds (when the method clones), then PPO's fine-tuning setup, the
-    BC-only (or initial) evaluation and the step-0 bundle."""
-    config, history = run.config, run.history
-    warm = clones(config)
+    step-0 bundle and the first evaluation."""
+    warm = clones(run.config)
     with _timed(run, "bc"):
         if warm:
             warm_start(run, run.console)
     act_through_executor(run)  # after DAgger, which acts on the plain envs
     start_fine_tuning(run, cloned)
+    run.checkpoint()  # the clone is committed before its evaluation, which may take minutes
+    _first_evaluation(run)
+
+
+def _first_evaluation(run: _Run) -> None:
+    """The BC-only (or initial) evaluation at step 0, then the step-0 bundle again with it."""
+    config, history = run.config, run.history
+    warm = clones(config)
     with _timed(run, "eval"):
         episodes = config.bc_eval_episodes if warm else config.periodic_eval_episodes
         first = run.evaluate(episodes, "BC only" if warm else "initial")
@@ -452,8 +471,8 @@ def _write_outputs(run: _Run, final: dict, resumed: bool) -> dict:
     )
     report["figures"] = [str(p) for p in write_figures(report, out)]
     write_evaluations([*history["evals"], final], run.config.periodic_eval_episodes, out)
-    write_report(report, out)
     run.checkpoint(final_bundle)
+    write_report(report, out)  # last: a report says the run finished and final/ is there
     return report
 
 

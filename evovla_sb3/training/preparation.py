@@ -12,11 +12,14 @@ Cache layout, under ``cache_root() / task``::
     <key>.discovery<fp>.dictionary.json              the stage dictionary
     <key>.discovery<fp>.stage_map.json               the HR stage map and its source
     <key>.evaluator-e<epochs>-nm<near misses>[-nohn].pt   the calibrated evaluator
+    <key>.evaluator-...pt.partial                    its epochs so far, while it is calibrated
     <key>.lock                                       held while a run prepares this key
 
 The key (:func:`_demo_key`) carries the demos' count, seed and image size and the simulator's
 fingerprint (and the scene edits of ``evovla deploy``), the dictionary's the discovery's own
-version: changed tasks, experts or discovery never reuse stale files. Concurrent runs sharing
+version: changed tasks, experts or discovery never reuse stale files. A user's ``demos_dir`` is
+keyed by its path and the digest of its ``checksums.json`` (another collection there is another
+key), and ``skip_corrupt`` has keys of its own (the intact episodes only). Concurrent runs sharing
 one cache prepare one key at a time (a file lock; each file is written atomically), so the
 second run waits, then reuses what the first made (DESIGN section 10).
 """
@@ -86,8 +89,14 @@ def prepare(
 
 def _demo_key(config: TrainConfig, scene_edits: tuple = ()) -> str:
     if config.demos_dir is not None:
-        digest = hashlib.sha1(str(Path(config.demos_dir).resolve()).encode()).hexdigest()[:10]
-        return f"custom-{digest}"
+        from evovla_sb3.data.checksums import CHECKSUMS
+
+        folder = Path(config.demos_dir)
+        key = f"custom-{hashlib.sha1(str(folder.resolve()).encode()).hexdigest()[:10]}"
+        sums = folder / CHECKSUMS  # the folder's content: another collection there is another key
+        if sums.is_file():
+            key += f"-sums{hashlib.sha1(sums.read_bytes()).hexdigest()[:8]}"
+        return key + ("-skipcorrupt" if config.skip_corrupt else "")
     from evovla_sb3.data.demos import envs_fingerprint
 
     # the simulator's fingerprint is part of the key: changed tasks or experts never reuse
@@ -135,7 +144,7 @@ def _dictionary(config: TrainConfig, folder: Path, key: str, demos_dir: Path) ->
     if dict_file.is_file():
         dictionary = load_dictionary(dict_file)
     else:
-        dictionary = discover_folder(config.task, demos_dir)
+        dictionary = discover_folder(config.task, demos_dir, skip_corrupt=config.skip_corrupt)
         dictionary.save(dict_file)
     map_file = folder / f"{dict_key}.stage_map.json"
     if map_file.is_file():
@@ -143,7 +152,7 @@ def _dictionary(config: TrainConfig, folder: Path, key: str, demos_dir: Path) ->
         stage_map, source = saved["stage_map"], saved["source"]
     else:
         try:  # evaluation only: the IoU map serves the HR metric, never training
-            result = recall_folder(config.task, dictionary, demos_dir)
+            result = recall_folder(config.task, dictionary, demos_dir, config.skip_corrupt)
             stage_map, source = {str(k): v for k, v in result.stage_map.items()}, "iou"
         except EvoVLAError:
             stage_map, source = None, "identity (no ground truth in the demos folder)"
@@ -186,10 +195,12 @@ def _evaluator(
     )
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", category=UserWarning, module=r"minari(\.|$)")
-        episodes = load_demos(demos_dir)
+        episodes = load_demos(demos_dir, config.skip_corrupt)
+    partial = ev_file.with_name(ev_file.name + ".partial")  # epochs committed so far
     with progress_bar(console) as progress:
         evaluator, _ = calibrate(
-            config.task, episodes, dictionary, cal, image_size, progress, scene_edits
+            config.task, episodes, dictionary, cal, image_size, progress, scene_edits, partial
         )
     evaluator.save(ev_file)
+    partial.unlink(missing_ok=True)
     return evaluator

@@ -21,7 +21,7 @@ import math
 from pathlib import Path
 
 from evovla_sb3.evaluation.statistics import SR_TARGET, paired_sign_test, sample_efficiency, wilson
-from evovla_sb3.fileio import atomic_write, atomic_write_text
+from evovla_sb3.fileio import atomic_savefig, atomic_write, atomic_write_text
 
 __all__ = [
     "build_report",
@@ -211,7 +211,7 @@ def write_figures(report: dict, out: str | Path) -> list[Path]:
     ax.legend(loc="best", fontsize=8)
     fig.tight_layout()
     written.append(out / "learning_curve.png")
-    fig.savefig(written[-1], dpi=100)
+    atomic_savefig(fig, written[-1], dpi=100)
     plt.close(fig)
 
     terms = report["reward_terms"]
@@ -224,7 +224,7 @@ def write_figures(report: dict, out: str | Path) -> list[Path]:
         ax.legend(loc="best", fontsize=7)
     fig.tight_layout()
     written.append(out / "reward_terms.png")
-    fig.savefig(written[-1], dpi=100)
+    atomic_savefig(fig, written[-1], dpi=100)
     plt.close(fig)
 
     by_stage = report.get("reward_terms_by_stage") or {}
@@ -237,7 +237,7 @@ def write_figures(report: dict, out: str | Path) -> list[Path]:
     ax.set(xlabel="seconds", title=f"wall time per phase (total {report['wall_time_total_s']} s)")
     fig.tight_layout()
     written.append(out / "wall_time.png")
-    fig.savefig(written[-1], dpi=100)
+    atomic_savefig(fig, written[-1], dpi=100)
     plt.close(fig)
     return written
 
@@ -261,7 +261,7 @@ def _stage_figure(plt, by_stage: dict, path: Path) -> Path:
     if keys:
         ax.legend(loc="best", fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
+    atomic_savefig(fig, path, dpi=100)
     plt.close(fig)
     return path
 

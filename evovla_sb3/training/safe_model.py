@@ -27,6 +27,7 @@ import numpy as np
 from evovla_sb3.errors import EvoVLAError
 
 __all__ = [
+    "DamagedModelError",
     "UnsafeFileError",
     "check_model_file",
     "decode_attribute",
@@ -44,6 +45,18 @@ _EPISODE_STATE = ("_last_obs", "_last_original_obs", "_last_episode_starts")
 
 class UnsafeFileError(EvoVLAError, ValueError):
     """A file that only loads by unpickling objects (which runs code the file names)."""
+
+
+class DamagedModelError(EvoVLAError, ValueError):
+    """A model file, or the JSON of its attributes, that is broken or does not fit the other."""
+
+
+#: what SB3 (and torch under it) raises on a model zip and attributes that do not fit each other
+#: (a space of another shape than the weights, a schedule that is not one, a truncated entry)
+_LOAD_ERRORS = (
+    AttributeError, IndexError, KeyError, OverflowError, RuntimeError, TypeError, ValueError,
+    zipfile.BadZipFile, EOFError,
+)  # fmt: skip
 
 
 # ------------------------------------------------------------------------------ allowlist
@@ -202,6 +215,8 @@ def encode_attribute(key: str, value) -> dict:
 
 def decode_attribute(d: dict) -> Any:
     """Inverse of :func:`encode_attribute` (classes only from the allowlist)."""
+    if not isinstance(d, dict):
+        raise ValueError(f"an attribute must be an object, got {type(d).__name__}")
     kind = d.get("kind")
     if kind == "none":
         return None
@@ -228,11 +243,19 @@ def decode_attribute(d: dict) -> Any:
 
 
 # ------------------------------------------------------------------------------ files
+def _zip_data(zip_path: str | Path) -> dict:
+    """The JSON ``data`` entry of an SB3 zip (its attributes; pickled ones as base64)."""
+    with zipfile.ZipFile(zip_path) as archive:
+        return json.loads(archive.read("data").decode())
+
+
+def _entries_with(data: dict, key: str) -> list[str]:
+    return [k for k, v in data.items() if isinstance(v, dict) and key in v]
+
+
 def pickled_entries(zip_path: str | Path) -> list[str]:
     """The ``data`` keys of an SB3 zip that SB3 would unpickle (``":serialized:"``)."""
-    with zipfile.ZipFile(zip_path) as archive:
-        data = json.loads(archive.read("data").decode())
-    return [k for k, v in data.items() if isinstance(v, dict) and ":serialized:" in v]
+    return _entries_with(_zip_data(zip_path), ":serialized:")
 
 
 def save_model(model, path: str | Path) -> dict:
@@ -321,13 +344,23 @@ def load_model(
     Refuses (:class:`UnsafeFileError`) a ``data`` entry that still holds pickled objects,
     unless ``trust_pickle`` (then SB3 unpickles what ``objects`` does not replace)."""
     path = Path(path)
-    if pickled_entries(path) and not trust_pickle:
+    data = _zip_data(path)
+    if _entries_with(data, ":serialized:") and not trust_pickle:
         check_model_file(path, fix)  # raises, naming the entries
+    if not isinstance(objects, dict | None):
+        raise DamagedModelError(f"{path}: its model_objects must be an object of attributes")
     try:
         custom = {k: decode_attribute(v) for k, v in (objects or {}).items()}
-    except (KeyError, TypeError, ValueError) as err:
-        raise UnsafeFileError(f"{path}: bundle.json model_objects is damaged ({err})") from err
+    except _LOAD_ERRORS as err:
+        raise DamagedModelError(f"{path}: its model_objects are damaged ({err})") from err
+    missing = [k for k in _entries_with(data, MARKER) if k not in custom]
+    if missing:
+        raise DamagedModelError(f"{path}: model_objects lacks {', '.join(missing)}")
     try:
         return cls.load(path, env=env, device=device, custom_objects=custom)
     except pickle.UnpicklingError:
         raise _refusal(path, "a state dict in it holds pickled objects", fix) from None
+    except _LOAD_ERRORS as err:  # SB3 checks little of what it loads: many types, one meaning
+        raise DamagedModelError(
+            f"{path}: does not load with its model_objects ({type(err).__name__}: {str(err)[:200]})"
+        ) from err

@@ -48,7 +48,7 @@ def warm_start(run, console: Console) -> None:
     config, policy = run.config, run.model.policy
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", category=UserWarning, module=r"minari(\.|$)")
-        demos = load_demos(run.prepared.demos_dir)
+        demos = load_demos(run.prepared.demos_dir, config.skip_corrupt)
     cls = task_class(config.task)
     replay_shaping = None
     if run.shaping_config is not None:
