@@ -12,7 +12,7 @@ from typing import Annotated
 import typer
 from rich.console import Console
 
-from evovla_sb3.cli.output import warning_lines
+from evovla_sb3.cli.output import fail, warning_lines
 
 app = typer.Typer(
     help="Checkpoint bundles: upgrade old ones to the safe format.", no_args_is_help=True
@@ -76,18 +76,17 @@ def upgrade_command(
 
     console = Console(stderr=True)
 
-    def fail(message: str) -> typer.Exit:
-        console.print(f"error: {message}", markup=False, highlight=False, soft_wrap=True)
-        return typer.Exit(2)
-
     bundles = _bundles_in(old)
     if not bundles:
         raise fail(
+            console,
             f"{old} is neither a checkpoint bundle (no bundle.json) nor a run folder with "
-            "bundles (final/, checkpoints/step_*); pass a folder written by `evovla train`"
+            "bundles (final/, checkpoints/step_*); pass a folder written by `evovla train`",
         )
     if out is not None and len(bundles) > 1:
-        raise fail(f"--out {out}: {old} holds {len(bundles)} bundles; upgrade them in place")
+        raise fail(
+            console, f"--out {out}: {old} holds {len(bundles)} bundles; upgrade them in place"
+        )
     done = []
     for path in bundles:
         try:
@@ -111,7 +110,7 @@ def upgrade_command(
                 warnings.simplefilter("ignore")
                 written = upgrade_bundle(path, out)
         except EvoVLAError as err:
-            raise fail(str(err)) from err
+            raise fail(console, err) from err
         console.print(
             f"wrote {written}: no pickles, SHA-256 manifest; it opens without --trust-pickle",
             markup=False,

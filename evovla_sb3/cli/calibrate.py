@@ -14,7 +14,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from evovla_sb3.cli.demos import SKIP_CORRUPT_HELP
-from evovla_sb3.cli.output import warning_lines
+from evovla_sb3.cli.output import fail, warning_lines
 from evovla_sb3.data.demos import DemosWarning
 from evovla_sb3.envs import TASKS
 from evovla_sb3.errors import EvoVLAError
@@ -24,11 +24,6 @@ TaskName = Enum("TaskName", {name: name for name in TASKS}, type=str)
 
 class CalibrateInputError(EvoVLAError, ValueError):
     """Inputs of ``evovla calibrate`` that do not fit together."""
-
-
-def _fail(console: Console, err: Exception) -> typer.Exit:
-    console.print(f"error: {err}", markup=False, highlight=False, soft_wrap=True)
-    return typer.Exit(2)
 
 
 def validate_inputs(task: str, demos: Path, dictionary_file: Path, out: Path):
@@ -159,7 +154,7 @@ def calibrate_command(
         if task is None and manifest.kind != "env":
             raise CalibrateInputError(f"{demos} holds the task {name!r}: pass --task {name}")
     except (DemosError, StageDictionaryError, CalibrateInputError) as err:
-        raise _fail(console, err) from err
+        raise fail(console, err) from err
     config = CalibrationConfig(epochs=epochs or 12, seed=seed, hard_negatives=hard_negatives)
     partial = partial_path(out)  # the epochs committed so far: a killed run's rerun continues
     columns = (
@@ -181,7 +176,7 @@ def calibrate_command(
             else:
                 loaded = load_demos(demos, skip_corrupt)
     except DemosError as err:
-        raise _fail(console, err) from err
+        raise fail(console, err) from err
     with Progress(*columns, console=console) as progress:
         if manifest.kind == "env":
             from evovla_sb3.rewards.env_calibration import MIN_OPTIMIZER_STEPS, calibrate_env
@@ -192,7 +187,7 @@ def calibrate_command(
                     loaded, stage_dict, config, progress, floor, negative, partial
                 )
             except ValueError as err:
-                raise _fail(console, err) from err
+                raise fail(console, err) from err
         else:
             evaluator, report = calibrate(
                 name,

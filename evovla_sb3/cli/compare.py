@@ -12,6 +12,7 @@ from rich.console import Console
 from rich.table import Table
 
 from evovla_sb3.cli.bundle import TRUST_PICKLE_HELP
+from evovla_sb3.cli.output import fail
 
 
 class Backend(str, Enum):
@@ -140,8 +141,7 @@ def compare_command(
                 console=console,
             )
     except EvoVLAError as err:
-        console.print(f"error: {err}", markup=False, highlight=False, soft_wrap=True)
-        raise typer.Exit(2) from err
+        raise fail(console, err) from err
     out = summary["results"]
     if out["tasks"]:
         console.print(_table(out))

@@ -13,7 +13,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from evovla_sb3.cli.output import warning_lines
+from evovla_sb3.cli.output import fail, warning_lines
 from evovla_sb3.data.demos import PACINGS, DemosError, DemosWarning
 from evovla_sb3.envs import TASKS
 from evovla_sb3.errors import UnknownTaskError
@@ -41,11 +41,6 @@ def _size_mb(root: Path) -> float:
     """Bytes under ``root`` (files only, links not followed), in MB (10^6 bytes)."""
     total = sum(p.stat().st_size for p in root.rglob("*") if p.is_file() and not p.is_symlink())
     return total / 1e6
-
-
-def _fail(console: Console, err: Exception) -> typer.Exit:
-    console.print(f"error: {err}", markup=False, highlight=False, soft_wrap=True)
-    return typer.Exit(2)
 
 
 @app.command("collect")
@@ -98,7 +93,7 @@ def collect_command(
 
     console = Console(stderr=True)
     if (task is None) == (env is None):
-        raise _fail(console, DemosError("give exactly one of --task (built-in) and --env (gym id)"))
+        raise fail(console, DemosError("give exactly one of --task (built-in) and --env (gym id)"))
     start = time.perf_counter()
     try:
         with warnings.catch_warnings():
@@ -123,7 +118,7 @@ def collect_command(
                     console=console,
                 )
     except (EvoVLAError, UnknownTaskError) as err:
-        raise _fail(console, err) from err
+        raise fail(console, err) from err
     seconds = time.perf_counter() - start
     size_mb = _size_mb(out)
     total_steps = _total_steps(out)
@@ -215,7 +210,7 @@ def stats_command(
         with warning_lines(console, DemosWarning):
             stats = compute_folder_stats(demos, skip_corrupt=skip_corrupt)
     except (DemosError, UnknownTaskError, StatsError) as err:
-        raise _fail(console, err) from err
+        raise fail(console, err) from err
     console.print(_stats_table(stats))
     console.print(f"wrote {demos / STATS_FILE}", markup=False, highlight=False)
     if json_out:
@@ -258,7 +253,7 @@ def verify_command(
     try:
         report = verify_folder(demos)
     except DemosError as err:
-        raise _fail(console, err) from err
+        raise fail(console, err) from err
 
     def line(text: str) -> None:
         if json_out:
@@ -326,7 +321,7 @@ def _write_checksums(console: Console, demos: Path, json_out: bool) -> None:
             )
         written = write_checksums(demos, manifest)
     except DemosError as err:
-        raise _fail(console, err) from err
+        raise fail(console, err) from err
     console.print(f"wrote {written}", markup=False, highlight=False)
     if json_out:
         typer.echo(json.dumps({"demos": str(demos), "written": str(written)}))

@@ -13,6 +13,7 @@ from rich.console import Console
 from rich.table import Table
 
 from evovla_sb3.cli.bundle import TRUST_PICKLE_HELP, trust_warnings
+from evovla_sb3.cli.output import fail
 from evovla_sb3.envs import TASKS
 from evovla_sb3.errors import EvoVLAError
 
@@ -133,8 +134,7 @@ def deploy_command(
                 )
                 validate_run(cfg, out, resume=False)
         except EvoVLAError as err:
-            console.print(f"error: {err}", markup=False, highlight=False, soft_wrap=True)
-            raise typer.Exit(2) from err
+            raise fail(console, err) from err
         try:
             if finetune_steps > 0:
                 result = finetune_on_robot(
@@ -147,11 +147,9 @@ def deploy_command(
                 rows = _rows("deploy", result)
                 rows.append(("videos", str(len(result["videos"]))))
         except BundleError as err:  # a bundle file that changed since it was checked: bad input
-            console.print(f"error: {err}", markup=False, highlight=False, soft_wrap=True)
-            raise typer.Exit(2) from err
+            raise fail(console, err) from err
         except EvoVLAError as err:
-            console.print(f"error: {err}", markup=False, highlight=False, soft_wrap=True)
-            raise typer.Exit(1) from err
+            raise fail(console, err, 1) from err
         console.print(_table(f"evovla deploy: {task.value} on {robot}", rows))
         if json_out:
             typer.echo(json.dumps(result, default=str))

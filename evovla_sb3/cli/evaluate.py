@@ -13,6 +13,7 @@ from rich.console import Console
 from rich.table import Table
 
 from evovla_sb3.cli.bundle import TRUST_PICKLE_HELP, trust_warnings
+from evovla_sb3.cli.output import fail
 from evovla_sb3.envs import TASKS
 from evovla_sb3.evaluation.policies import POLICIES
 from evovla_sb3.evaluation.runner import EvalSummary, evaluate
@@ -140,24 +141,22 @@ def _eval_bundle(
     from evovla_sb3.evaluation.checkpoint import evaluate_bundle
     from evovla_sb3.training.bundle import BundleError, load_bundle
 
-    def fail(message: str) -> typer.Exit:
-        console.print(f"error: {message}", markup=False, highlight=False, soft_wrap=True)
-        return typer.Exit(2)
-
     if not path.exists():
         raise fail(
+            console,
             f"--policy {path}: neither a reference policy ({', '.join(POLICIES)}) nor an "
-            "existing checkpoint bundle folder"
+            "existing checkpoint bundle folder",
         )
     try:
         bundle = load_bundle(path, trust_pickle)
         if bundle.task != task:
             raise fail(
+                console,
                 f"{path} is a checkpoint for task {bundle.task!r}, not {task!r}; pass --task "
-                f"{bundle.task} or a bundle trained on {task}"
+                f"{bundle.task} or a bundle trained on {task}",
             )
     except EvoVLAError as err:
-        raise fail(str(err)) from err
+        raise fail(console, err) from err
     columns = (TextColumn(f"[bold]{task}[/] bundle"), BarColumn(), MofNCompleteColumn())
     with Progress(*columns, TextColumn("SR {task.fields[sr]}"), console=console) as progress:
         bar = progress.add_task("episodes", total=episodes, sr="-")
@@ -173,7 +172,7 @@ def _eval_bundle(
                 trust_pickle=trust_pickle,
             )
         except BundleError as err:  # a file that changed since it was checked
-            raise fail(str(err)) from err
+            raise fail(console, err) from err
     console.print(_bundle_table(out))
     if out["videos"]:
         console.print(f"videos: {video} ({len(out['videos'])} files)")

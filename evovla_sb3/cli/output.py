@@ -1,10 +1,11 @@
-"""Console helpers shared by the commands: warnings shown as one ``warning:`` line each."""
+"""Console helpers shared by the commands: errors and warnings as one line each."""
 
 from __future__ import annotations
 
 import contextlib
 import warnings
 
+import typer
 from rich.console import Console
 
 
@@ -31,3 +32,13 @@ def warning_lines(console: Console, *categories: type[Warning]):
             yield
         finally:
             warnings.showwarning = previous
+
+
+def fail(console: Console, problem: Exception | str, code: int = 2) -> typer.Exit:
+    """Print ``problem`` as one ``error: ...`` line; return the ``typer.Exit`` to raise.
+
+    Exit code 2 is bad input (a file, option or bundle the user can fix), 1 a run that failed.
+    Raise it ``from err`` so that the cause stays on the exception for a debugger.
+    """
+    console.print(f"error: {problem}", markup=False, highlight=False, soft_wrap=True)
+    return typer.Exit(code)

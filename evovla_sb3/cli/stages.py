@@ -12,7 +12,7 @@ from rich.console import Console
 from rich.table import Table
 
 from evovla_sb3.cli.demos import SKIP_CORRUPT_HELP
-from evovla_sb3.cli.output import warning_lines
+from evovla_sb3.cli.output import fail, warning_lines
 from evovla_sb3.data.demos import DemosWarning
 from evovla_sb3.envs import TASKS
 from evovla_sb3.errors import EvoVLAError
@@ -66,8 +66,7 @@ def check_command(
     try:
         dictionary = load_dictionary(file)
     except StageDictionaryError as err:
-        console.print(str(err), markup=False)
-        raise typer.Exit(2) from err
+        raise fail(console, err) from err
     problems = check_dictionary(dictionary, min_stage_length=min_stage_length)
     for problem in problems:
         if json_out:
@@ -92,11 +91,6 @@ def check_command(
         typer.echo(json.dumps(out))
     if problems:
         raise typer.Exit(1)
-
-
-def _fail(console: Console, err: Exception, code: int = 2):
-    console.print(str(err), markup=False)
-    raise typer.Exit(code) from err
 
 
 @app.command("discover")
@@ -137,7 +131,7 @@ def discover_command(
                     task.value, demos, backend.value, num_videos, skip_corrupt=skip_corrupt
                 )
     except (EvoVLAError, ValueError) as err:
-        _fail(console, err)
+        raise fail(console, err) from err
     dictionary.save(out)
     problems = check_dictionary(dictionary)
     for problem in problems:
@@ -183,7 +177,7 @@ def recall_command(
         with warning_lines(console, DemosWarning):
             result = recall_folder(task.value, dictionary, demos, skip_corrupt)
     except (EvoVLAError, ValueError) as err:
-        _fail(console, err)
+        raise fail(console, err) from err
     table = Table(title=f"stage recall: {task.value}")
     for column in ("demos", "GT stages", "discovered", "recall", "precision", "matched"):
         table.add_column(column, justify="right")
@@ -227,6 +221,6 @@ def ship_command(
     try:
         written = regenerate_shipped(work, episodes=episodes, console=console)
     except (EvoVLAError, ValueError) as err:
-        _fail(console, err, code=1)
+        raise fail(console, err, 1) from err
     for task, path in written.items():
         console.print(f"{task}: {path}")

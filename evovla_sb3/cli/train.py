@@ -14,7 +14,7 @@ from rich.table import Table
 
 from evovla_sb3.cli.bundle import TRUST_PICKLE_HELP, trust_warnings
 from evovla_sb3.cli.demos import SKIP_CORRUPT_HELP
-from evovla_sb3.cli.output import warning_lines
+from evovla_sb3.cli.output import fail, warning_lines
 from evovla_sb3.data.demos import DemosWarning
 from evovla_sb3.envs import TASKS
 from evovla_sb3.errors import EvoVLAError
@@ -210,8 +210,7 @@ def train_command(
                 env, config, dictionary, evaluator, shaped, total_steps, seed, overrides
             )
         except EvoVLAError as err:
-            Console(stderr=True).print(f"error: {err}", markup=False, highlight=False)
-            raise typer.Exit(2) from err
+            raise fail(Console(stderr=True), err) from err
         out = out if out != Path("runs/evovla") else Path("runs") / "env"
         run_env_training(cfg, out, json_out, print_config)
         return
@@ -245,8 +244,7 @@ def train_command(
             validate_run(cfg, out, resume, trust_pickle=trust_pickle)  # all, before any work
         check_tracker(track)  # a missing [track] extra
     except EvoVLAError as err:
-        console.print(f"error: {err}", markup=False, highlight=False, soft_wrap=True)
-        raise typer.Exit(2) from err
+        raise fail(console, err) from err
     try:
         with tracking(track, cfg, out) as tracker, warning_lines(console, DemosWarning):
             with warnings.catch_warnings():  # shown once, by validate_run
@@ -254,8 +252,7 @@ def train_command(
                 report = run_training(cfg, out, cache, resume, console, trust_pickle=trust_pickle)
             record_report(tracker, report)
     except EvoVLAError as err:  # the run itself failed
-        console.print(f"error: {err}", markup=False, highlight=False, soft_wrap=True)
-        raise typer.Exit(1) from err
+        raise fail(console, err, 1) from err
     console.print(_table(report))
     for warning in report.get("reward_warnings", []):  # a term that dominates by accident
         console.print(f"warning: {warning['text']}", markup=False, highlight=False)

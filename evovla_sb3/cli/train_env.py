@@ -10,6 +10,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from evovla_sb3.cli.output import fail
 from evovla_sb3.errors import EvoVLAError
 from evovla_sb3.settings import apply_overrides
 
@@ -84,13 +85,11 @@ def run_env_training(cfg, out: Path, json_out: bool, print_config: bool) -> None
             if cfg.shaped and not Path(path).is_file():
                 raise EvoVLAError(f"--{name} {path}: no such file")
     except EvoVLAError as err:
-        console.print(f"error: {err}", markup=False, highlight=False, soft_wrap=True)
-        raise typer.Exit(2) from err
+        raise fail(console, err) from err
     try:
         report = train_env(cfg, out, console)
     except EvoVLAError as err:
-        console.print(f"error: {err}", markup=False, highlight=False, soft_wrap=True)
-        raise typer.Exit(1) from err
+        raise fail(console, err, 1) from err
     console.print(_table(report))
     console.print(f"report: {out / 'report.json'}; model: {out / 'model.zip'}")
     if json_out:
