@@ -29,6 +29,24 @@ def test_a_failed_write_leaves_the_old_file_and_no_temporary_one(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.json"]
 
 
+def test_a_write_removes_the_temporaries_of_killed_writers_and_keeps_live_ones(tmp_path):
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()  # its PID names no process now (reused only after the PID space wraps)
+    live = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        killed = tmp_path / f".report.json.{dead.pid}-0badc0de.tmp"
+        running = tmp_path / f".report.json.{live.pid}-0badc0de.tmp"
+        other = tmp_path / f".stats.json.{dead.pid}-0badc0de.tmp"  # another file's: not ours
+        for stale in (killed, running, other):
+            stale.write_text("half")
+        atomic_write_text(tmp_path / "report.json", "{}")
+        left = sorted(p.name for p in tmp_path.iterdir())
+        assert left == sorted(["report.json", running.name, other.name])
+    finally:
+        live.kill()
+        live.wait()
+
+
 def _add_under_lock(lock: str, counter: str, times: int) -> None:
     for _ in range(times):
         with file_lock(lock):

@@ -16,6 +16,7 @@ import re
 import shutil
 from pathlib import Path
 
+from evovla_sb3.fileio import other_process_alive
 from evovla_sb3.training.bundle import META, Bundle, BundleError
 from evovla_sb3.training.config import TrainConfig
 
@@ -72,16 +73,7 @@ NEW, OLD, DELETING = ".tmp-", ".old-", ".del-"
 
 def _writer_alive(child: Path) -> bool:
     """Whether the process that named ``child`` (``...-PID``) is another live one."""
-    pid = child.name.rsplit("-", 1)[-1]
-    if not pid.isdigit() or int(pid) == os.getpid():
-        return False
-    try:
-        os.kill(int(pid), 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # alive, another user's
-        return True
-    return True
+    return other_process_alive(child.name.rsplit("-", 1)[-1])
 
 
 def recover_partial(folder: str | Path) -> list[Path]:

@@ -15,7 +15,6 @@ from __future__ import annotations
 import collections
 import json
 import math
-import os
 import pickle
 import re
 import zipfile
@@ -25,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from evovla_sb3.errors import EvoVLAError
+from evovla_sb3.fileio import atomic_write
 
 __all__ = [
     "DamagedModelError",
@@ -278,11 +278,13 @@ def save_model(model, path: str | Path) -> dict:
                 raise TypeError(f"model attribute {key!r}: {err}") from err
             data[key] = {MARKER: "bundle.json model_objects"}
     entries["data"] = json.dumps(data, indent=4).encode()
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as archive:
-        for name, blob in entries.items():
-            archive.writestr(name, blob)
-    os.replace(tmp, path)
+
+    def write(tmp: Path) -> None:
+        with zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as archive:
+            for name, blob in entries.items():
+                archive.writestr(name, blob)
+
+    atomic_write(path, write)
     return objects
 
 
