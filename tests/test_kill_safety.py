@@ -110,6 +110,17 @@ def _invoke(args: list) -> dict:
     return _json_line(result)
 
 
+def _rerun(args: list, cwd: Path) -> dict:
+    """Run the CLI in a fresh process, as a user's rerun is; asserts exit 0 and returns its
+    JSON line. For results compared bit for bit with the killed run's: this process's torch
+    settings (thread counts set by other test modules) cannot differ from the killed one's."""
+    proc = subprocess.run(
+        evovla(*args), capture_output=True, text=True, cwd=cwd, env=_env(), timeout=600
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return _json_line(proc)
+
+
 def _leftovers(folder: Path) -> list[str]:
     return [p.name for p in folder.iterdir() if p.name.startswith(PARTIAL)]
 
@@ -238,14 +249,14 @@ def test_calibrate_killed_continues_after_the_last_committed_epoch(
     assert killed_at <= done < epochs
     history = th.load(partial, weights_only=True)["history"]
 
-    got = _invoke([*args, "--json"])  # the same command
+    got = _rerun([*args, "--json"], tmp_path)  # the same command
     assert got["resumed_at_epoch"] >= done and got["epochs"] == epochs
     evaluator = CompactEvaluator.load(out)
     losses = evaluator.metadata["loss_history"]
     assert len(losses) == epochs and losses[:done] == history  # those epochs were not redone
     assert not partial.exists()  # removed once the checkpoint is written
     if straight:  # the same weights as a calibration that was never killed
-        _invoke([*inputs, "--out", tmp_path / "straight.pt", *settings, "--json"])
+        _rerun([*inputs, "--out", tmp_path / "straight.pt", *settings, "--json"], tmp_path)
         a = CompactEvaluator.load(tmp_path / "straight.pt").tower.state_dict()
         b = evaluator.tower.state_dict()
         assert all(th.equal(a[k], b[k]) for k in a)

@@ -9,7 +9,8 @@ import torch.nn.functional as F
 from evovla_sb3.errors import EvoVLAError, InvalidConfigError
 from evovla_sb3.rewards.memory import LongHorizonMemory, MemoryConfig, MemoryInputError
 
-torch.set_num_threads(1)
+# one torch thread for this module only (set at import it would hold for the whole session)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 D_IN = 16
 

@@ -15,7 +15,8 @@ from evovla_sb3.errors import EvoVLAError, InvalidConfigError
 from evovla_sb3.rewards.poe import ForwardModel, InverseModel, POEConfig, PoseCuriosity
 from evovla_sb3.rewards.pose import InvalidPoseError, relative_pose
 
-torch.set_num_threads(1)
+# one torch thread for this module only (set at import it would hold for the whole session)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def yaw_quat(yaw: float) -> np.ndarray:
