@@ -56,7 +56,8 @@ def other_process_alive(pid: str | int) -> bool:
 
 
 def _remove_stale_temporaries(path: Path) -> None:
-    # .NAME.PID-XXXXXXXX.tmp[SUFFIX] of earlier writes; this process's own are in use or gone
+    # earlier writes named their temporaries ".{name}.{pid}-{8 hex digits}.tmp{suffix}"; this
+    # process's own are either in use by another of its threads or already gone
     prefix = f".{path.name}."
     for sibling in path.parent.glob(f"{glob.escape(prefix)}*-*.tmp*"):
         pid = sibling.name[len(prefix) :].split("-", 1)[0]

@@ -292,34 +292,11 @@ def verify_command(
 
 
 def _write_checksums(console: Console, demos: Path, json_out: bool) -> None:
-    """``verify --write``: checksums for a complete folder that has none (every episode is read
-    once, in a child process, first)."""
-    from evovla_sb3.data.checksums import (
-        CHECKSUMS,
-        episode_digests_isolated,
-        hdf5_file,
-        read_checksums,
-        write_checksums,
-    )
-    from evovla_sb3.data.demos import CorruptDemosError, read_manifest
+    """``verify --write``: checksums for a complete folder that has none."""
+    from evovla_sb3.data.checksums import record_checksums
 
     try:
-        manifest = read_manifest(demos)
-        if read_checksums(demos) is not None:
-            raise DemosError(
-                f"{demos} already carries {CHECKSUMS}; verify it with `evovla demos verify "
-                f"{demos}` (--write records checksums only for a folder written before them)"
-            )
-        path = hdf5_file(demos, manifest)
-        found = episode_digests_isolated(path) if path.is_file() else {"error": "it is missing"}
-        problem = found["error"] or next(iter(found["errors"].items()), None)
-        if problem:
-            raise CorruptDemosError(
-                f"{path} cannot be read ({problem}); checksums would record a damaged folder: "
-                f"delete {demos} and collect it again",
-                path,
-            )
-        written = write_checksums(demos, manifest)
+        written = record_checksums(demos)
     except DemosError as err:
         raise fail(console, err) from err
     console.print(f"wrote {written}", markup=False, highlight=False)

@@ -60,6 +60,7 @@ __all__ = [
     "episode_digests_isolated",
     "hdf5_file",
     "read_checksums",
+    "record_checksums",
     "verify_folder",
     "write_checksums",
 ]
@@ -106,11 +107,18 @@ def _hdf5_episodes(path: Path) -> dict[str, str]:
     return result["episodes"]
 
 
-def write_checksums(root: str | Path, manifest: Manifest, manifest_text: str | None = None) -> Path:
+def write_checksums(
+    root: str | Path,
+    manifest: Manifest,
+    manifest_text: str | None = None,
+    episodes: dict[str, str] | None = None,
+) -> Path:
     """Write ``root/checksums.json`` (atomically) for the folder's present files.
 
     ``manifest_text``: the manifest's final content, hashed in place of the file on disk (the
     collectors write checksums before they mark the manifest complete); None hashes the file.
+    ``episodes``: the HDF5 file's episode digests when the caller has them already (None: read
+    them here, from a file this process has just written).
     """
     root = Path(root).expanduser().resolve()
     files = {}
@@ -127,9 +135,38 @@ def write_checksums(root: str | Path, manifest: Manifest, manifest_text: str | N
         "format": FORMAT,
         "algorithm": "sha256",
         "files": dict(sorted(files.items())),
-        "episodes": {"file": h5.relative_to(root).as_posix(), "sha256": _hdf5_episodes(h5)},
+        "episodes": {
+            "file": h5.relative_to(root).as_posix(),
+            "sha256": _hdf5_episodes(h5) if episodes is None else episodes,
+        },
     }
     return atomic_write_text(root / CHECKSUMS, json.dumps(content, indent=1) + "\n")
+
+
+def record_checksums(root: str | Path) -> Path:
+    """Write checksums for a complete folder written before them (``evovla demos verify
+    --write``): its episodes are read once, in a child process, and a folder whose HDF5 file
+    does not read is refused rather than recorded as it is. Returns the checksums file.
+
+    Raises :class:`DemosError`: not a complete folder, checksums already there, or damage.
+    """
+    root = Path(root)
+    manifest = read_manifest(root)
+    if read_checksums(root) is not None:
+        raise DemosError(
+            f"{root} already carries {CHECKSUMS}; verify it with `evovla demos verify {root}` "
+            "(--write records checksums only for a folder written before them)"
+        )
+    path = hdf5_file(root, manifest)
+    found = episode_digests_isolated(path) if path.is_file() else {"error": "it is missing"}
+    problem = found["error"] or next(iter(found["errors"].items()), None)
+    if problem:
+        raise CorruptDemosError(
+            f"{path} cannot be read ({problem}); checksums would record a damaged folder: "
+            f"delete {root} and collect it again",
+            path,
+        )
+    return write_checksums(root, manifest, episodes=found["episodes"])
 
 
 # ------------------------------------------------------------------------------ reading
@@ -256,8 +293,9 @@ def episode_digests_isolated(path: Path, timeout: float | None = None) -> dict:
         return {**failed, "error": f"the HDF5 reader crashed on it ({name})"}
     try:
         result = json.loads(proc.stdout.strip().splitlines()[-1])
-        assert isinstance(result, dict) and {"episodes", "errors", "error"} <= set(result)
-    except (IndexError, ValueError, AssertionError):
+    except (IndexError, ValueError):
+        result = None
+    if not (isinstance(result, dict) and {"episodes", "errors", "error"} <= set(result)):
         tail = (proc.stderr.strip().splitlines() or ["no output"])[-1][:200]
         return {**failed, "error": f"the HDF5 reader failed (exit {proc.returncode}: {tail})"}
     return result
@@ -265,9 +303,10 @@ def episode_digests_isolated(path: Path, timeout: float | None = None) -> dict:
 
 def _check_episodes(path: Path, expected: dict[str, str]) -> list[Finding]:
     """Per-episode findings of an HDF5 file that differs from its checksum."""
-    found = episode_digests_isolated(path) if path.is_file() else {
-        "episodes": {}, "errors": {}, "error": "the file is gone"
-    }  # fmt: skip
+    if path.is_file():
+        found = episode_digests_isolated(path)
+    else:
+        found = {"episodes": {}, "errors": {}, "error": "the file is gone"}
     if found["error"]:
         return [Finding(i, "unreadable", found["error"]) for i in sorted(expected, key=int)]
     out = []

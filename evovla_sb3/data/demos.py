@@ -182,10 +182,11 @@ def read_errors(root: str | Path, folder: Path):
     except EvoVLAError:
         raise
     except Exception as err:  # h5py, PIL and Minari fail in many ways on a damaged file
-        detail = " ".join(f"{type(err).__name__}: {err}".split())[:300]
+        from evovla_sb3.data.hdf5_digest import describe_error
+
         raise CorruptDemosError(
-            f"{folder} cannot be read ({detail}): the demonstration folder {root} is damaged; "
-            "delete it and collect it again",
+            f"{folder} cannot be read ({describe_error(err)}): the demonstration folder {root} "
+            "is damaged; delete it and collect it again",
             folder,
         ) from err
 

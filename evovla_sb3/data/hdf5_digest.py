@@ -66,7 +66,7 @@ def _put_node(digest, node) -> None:
     _put(digest, b".")
 
 
-def _describe(err: Exception) -> str:
+def describe_error(err: Exception) -> str:
     """One line: the exception's type and message, whitespace collapsed, at most 300 chars."""
     return " ".join(f"{type(err).__name__}: {err}".split())[:300]
 
@@ -88,20 +88,20 @@ def episode_digests(path: str) -> dict:
     try:
         file = h5py.File(path, "r")
     except Exception as err:  # any reader failure is a finding, not a crash
-        out["error"] = _describe(err)
+        out["error"] = describe_error(err)
         return out
     with file:
         try:
             names = [n for n in file if EPISODE.fullmatch(n)]
         except Exception as err:
-            out["error"] = _describe(err)
+            out["error"] = describe_error(err)
             return out
         for name in sorted(names, key=lambda n: int(EPISODE.fullmatch(n).group(1))):
             index = str(int(EPISODE.fullmatch(name).group(1)))
             try:
                 out["episodes"][index] = episode_digest(file[name])
             except Exception as err:
-                out["errors"][index] = _describe(err)
+                out["errors"][index] = describe_error(err)
     return out
 
 
