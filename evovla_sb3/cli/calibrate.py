@@ -61,11 +61,6 @@ def validate_inputs(task: str, demos: Path, dictionary_file: Path, out: Path):
     return manifest, dictionary
 
 
-def partial_path(out: Path) -> Path:
-    """Where calibration commits its state after each epoch while ``out`` is being made."""
-    return out.with_name(out.name + ".partial")
-
-
 def _table(report: dict) -> Table:
     fig = report["heldout"]
     table = Table(
@@ -145,6 +140,7 @@ def calibrate_command(
     """
     from evovla_sb3.data.demos import DemosError, load_demos, read_manifest
     from evovla_sb3.rewards.calibration import CalibrationConfig, calibrate
+    from evovla_sb3.rewards.calibration_state import partial_path
     from evovla_sb3.stages.dictionary import StageDictionaryError
 
     console = Console(stderr=True)

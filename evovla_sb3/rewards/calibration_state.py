@@ -25,7 +25,13 @@ import torch
 
 from evovla_sb3.fileio import atomic_write
 
-__all__ = ["EpochState", "inputs_key"]
+__all__ = ["EpochState", "inputs_key", "partial_path"]
+
+
+def partial_path(checkpoint: Path) -> Path:
+    """Where the epochs of the evaluator checkpoint ``checkpoint`` are committed while it is
+    calibrated (``CKPT.partial``; removed once the checkpoint is written)."""
+    return checkpoint.with_name(checkpoint.name + ".partial")
 
 
 def inputs_key(config: dict, texts, images, stage, is_nm) -> str:

@@ -176,6 +176,7 @@ def _evaluator(
     ``image_size``); recalibrated when the cached one was calibrated for another dictionary."""
     from evovla_sb3.data.demos import load_demos
     from evovla_sb3.rewards.calibration import CalibrationConfig, calibrate
+    from evovla_sb3.rewards.calibration_state import partial_path
     from evovla_sb3.rewards.compact import CompactEvaluator, dictionary_fingerprint
 
     hard = "no_hard_negatives" not in config.ablations
@@ -196,7 +197,7 @@ def _evaluator(
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", category=UserWarning, module=r"minari(\.|$)")
         episodes = load_demos(demos_dir, config.skip_corrupt)
-    partial = ev_file.with_name(ev_file.name + ".partial")  # epochs committed so far
+    partial = partial_path(ev_file)  # epochs committed so far
     with progress_bar(console) as progress:
         evaluator, _ = calibrate(
             config.task, episodes, dictionary, cal, image_size, progress, scene_edits, partial
